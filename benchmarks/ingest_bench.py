@@ -10,7 +10,8 @@ Inputs are made once, in a temporary folder, from the real
 * lerobot: a v3.0 dataset written by the real lerobot library (AV1 through SVT-AV1, its
   defaults), one camera plus 6-D state/action, 4 episodes;
 * rosbag / mcap: a ROS 2 bag folder written by the real rosbags writer (sqlite3 / mcap
-  storage), each frame a sensor_msgs/msg/Image rgb8 plus a CameraInfo on /camera/...
+  storage), each frame a sensor_msgs/msg/Image rgb8 plus a CameraInfo on /camera/...;
+  rosbag-jpeg: the same in sqlite3 with sensor_msgs/msg/CompressedImage JPEG q95 frames.
 
 For each, the table gives the decode limit (PyAV decode alone, threaded, to YUV frames and
 to RGB arrays; for the JPEG folder OpenCV's imread on one thread; for the bags rosbags'
@@ -21,7 +22,7 @@ encode, Lance writes, commit), the ratio of the two, and the writer's JPEG encod
 thread. Each task runs once per round, interleaved; fps is the best round (the machine
 may be shared), CPU the median CPU time (all threads) per frame.
 
-Usage: python benchmarks/ingest_bench.py [--loops 2] [--sizes 480p,720p] [--kinds video,images,lerobot,rosbag,mcap]
+Usage: python benchmarks/ingest_bench.py [--loops 2] [--sizes 480p,720p] [--kinds video,images,lerobot,rosbag,mcap,rosbag-jpeg]
 """
 
 from __future__ import annotations
@@ -94,8 +95,11 @@ def write_lerobot(root: Path, frames: list[np.ndarray], episodes: int = 4) -> No
     ds.finalize()
 
 
-def write_ros2_bag(path: Path, storage: str, frames: list[np.ndarray], fps: float = 30.0) -> None:
-    """A ROS 2 bag folder ("sqlite3" or "mcap" storage): /camera/image_raw rgb8 + /camera/camera_info per frame."""
+def write_ros2_bag(path: Path, storage: str, frames: list[np.ndarray], fps: float = 30.0, compressed: bool = False) -> None:
+    """A ROS 2 bag folder ("sqlite3" or "mcap" storage): /camera/image_raw rgb8 + /camera/camera_info per frame.
+
+    compressed: /camera/image_raw/compressed CompressedImage JPEG q95 instead (what camera drivers usually record).
+    """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -108,27 +112,38 @@ def write_ros2_bag(path: Path, storage: str, frames: list[np.ndarray], fps: floa
     t0, period = 1_700_000_000 * 10**9, int(round(1e9 / fps))
     plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
     with Writer(path, version=9, storage_plugin=plugin) as wr:  # messages written as made: a bag is ~1 GB at 720p
-        img = wr.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=ts)
+        if compressed:
+            img = wr.add_connection("/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts)
+        else:
+            img = wr.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=ts)
         info = wr.add_connection("/camera/camera_info", "sensor_msgs/msg/CameraInfo", typestore=ts)
         for i, f in enumerate(frames):
             t = t0 + i * period
             wr.write(info, t, mb.serialize(mb.camera_info(K, w, h, t, "camera_optical_frame")))
-            wr.write(img, t, mb.serialize(mb.image(f, "rgb8", t, "camera_optical_frame")))
+            if compressed:
+                jpeg = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+                msg = mb.compressed_image("jpeg", jpeg, t, "camera_optical_frame")
+            else:
+                msg = mb.image(f, "rgb8", t, "camera_optical_frame")
+            wr.write(img, t, mb.serialize(msg))
 
 
 def bag_decode(path: Path) -> int:
-    """Decode limit of a bag: read and deserialise every Image message, pixels -> RGB array."""
+    """Decode limit of a bag: read and deserialise every (Compressed)Image message, pixels -> RGB array."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    from datasets4d.sources.ros_messages import decode_raw_image
+    from datasets4d.sources.ros_messages import decode_compressed_image, decode_raw_image
 
     n = 0
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as r:
-        conns = [c for c in r.connections if c.msgtype == "sensor_msgs/msg/Image"]
+        conns = [c for c in r.connections if c.msgtype.endswith("/Image") or c.msgtype.endswith("CompressedImage")]
         for conn, _, raw in r.messages(connections=conns):
             m = r.deserialize(raw, conn.msgtype)
-            decode_raw_image(m.encoding, m.height, m.width, m.step, m.data, bool(m.is_bigendian))
+            if conn.msgtype.endswith("CompressedImage"):
+                decode_compressed_image(m.format, m.data)
+            else:
+                decode_raw_image(m.encoding, m.height, m.width, m.step, m.data, bool(m.is_bigendian))
             n += 1
     return n
 
@@ -202,7 +217,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--loops", type=int, default=2, help="copies of the 200 source frames per input (default 2)")
     ap.add_argument("--sizes", default="480p,720p")
-    ap.add_argument("--kinds", default="video,images,lerobot,rosbag,mcap")
+    ap.add_argument("--kinds", default="video,images,lerobot,rosbag,mcap,rosbag-jpeg")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--no-prefetch", action="store_true", help="also time the video source decoding on the caller's thread")
     args = ap.parse_args()
@@ -246,9 +261,9 @@ def main() -> int:
                     tasks["lerobot/yuv"] = (n, lambda: pyav_decode(videos, rgb=False))
                     tasks["lerobot/rgb"] = (n, lambda: pyav_decode(videos, rgb=True))
                     tasks["lerobot/ingest"] = (n, lambda: ingest_once(str(root), work))
-            bags = {k: work / k for k in ("rosbag", "mcap") if k in kinds}
+            bags = {k: work / k for k in ("rosbag", "mcap", "rosbag-jpeg") if k in kinds}
             for k, bag in bags.items():
-                write_ros2_bag(bag, "sqlite3" if k == "rosbag" else "mcap", frames)
+                write_ros2_bag(bag, "mcap" if k == "mcap" else "sqlite3", frames, compressed=k == "rosbag-jpeg")
                 tasks[f"{k}/rgb"] = (n, lambda bag=bag: bag_decode(bag))
                 tasks[f"{k}/ingest"] = (n, lambda bag=bag: ingest_once(str(bag), work))
             t = run_rounds(tasks, args.rounds)
@@ -262,11 +277,12 @@ def main() -> int:
                 rows.append(("images (JPEG folder)", size_name, None, t["images/rgb"], t["images/ingest"], enc, "limit: cv2.imread on 1 thread; the source reads on 2"))
             if "lerobot/ingest" in t:
                 rows.append(("lerobot v3.0 (AV1)", size_name, t["lerobot/yuv"], t["lerobot/rgb"], t["lerobot/ingest"], enc, "+ 6-D state/action, 4 episodes"))
-            for k, label in (("rosbag", "ROS 2 bag (sqlite3)"), ("mcap", "ROS 2 bag (mcap)")):
+            for k, label, what in (("rosbag", "ROS 2 bag (sqlite3)", "rgb8 Image"), ("mcap", "ROS 2 bag (mcap)", "rgb8 Image"),
+                                   ("rosbag-jpeg", "ROS 2 bag, JPEG", "CompressedImage q95")):
                 if k in bags:
                     mb_size = sum(f.stat().st_size for f in bags[k].rglob("*") if f.is_file()) >> 20
                     rows.append((label, size_name, None, t[f"{k}/rgb"], t[f"{k}/ingest"], enc,
-                                 f"rgb8 Image + CameraInfo, {mb_size} MB; limit: AnyReader, 1 thread"))
+                                 f"{what} + CameraInfo, {mb_size} MB; limit: AnyReader, 1 thread"))
             shutil.rmtree(work)  # raw bags are large
             print(f"  {size_name}: {n} frames per input done", file=sys.stderr)
     print(f"\n{os.cpu_count()} cores, load average {load:.1f} -> {os.getloadavg()[0]:.1f}; fps = best of {args.rounds} interleaved rounds, "

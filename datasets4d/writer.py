@@ -9,7 +9,9 @@ episode with an unfinished one, so an episode that fails half-way is dropped who
 from __future__ import annotations
 
 import json
+import os
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from typing import Any, Callable
 
@@ -20,6 +22,7 @@ from lance.fragment import write_fragments
 
 from . import storage
 from .codecs import from_spec
+from .codecs.base import CodecError
 from .dataset import Dataset, annotation_table_schema, code_version, now_iso
 from .errors import D4DError, SchemaMismatch, SourceError
 from .format import CARD_NAME, EMBODIMENTS, EPISODES_SCHEMA, FRAMES_SCHEMA, SUMMARIES_TABLE
@@ -27,6 +30,33 @@ from .sources.base import EpisodeData, FrameData
 from .summary import EpisodeSummary
 
 HISTORY_KEEP = 200
+#: Threads encoding still-image frames (JPEG/PNG RGB, depth) beside the thread reading the source;
+#: the codecs release the GIL, so encoding overlaps decoding. D4D_ENCODE_THREADS overrides (1 = inline).
+ENCODE_THREADS = int(os.environ.get("D4D_ENCODE_THREADS") or min(4, os.cpu_count() or 1))
+
+_pool: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def encode_pool() -> ThreadPoolExecutor | None:
+    """This process's frame-encoding threads (made again after a fork), or None when encoding inline."""
+    global _pool
+    if ENCODE_THREADS <= 1:
+        return None
+    if _pool is None or _pool[0] != os.getpid():
+        _pool = (os.getpid(), ThreadPoolExecutor(ENCODE_THREADS, thread_name_prefix="d4d-encode"))
+    return _pool[1]
+
+
+def _encode(fn: Callable[[np.ndarray], Any], arr: np.ndarray, where: str) -> Any:
+    """fn(arr): a frame codec's bytes or a video encoder's packets; an array the codec refuses names its frame."""
+    try:
+        return fn(arr)
+    except CodecError as e:
+        raise SourceError(f"{where}: {e}") from None
+
+
+def _resolved(value: Any) -> Any:
+    return value.result() if isinstance(value, Future) else value
 
 
 class TableBuffer:
@@ -216,9 +246,19 @@ class EpisodeWriter:
         has_depth = has_pose = False
         state_dim = action_dim = 0
 
+        pool = encode_pool()
+        ahead = 4 * ENCODE_THREADS  # frames being encoded at most: bounds memory, keeps every thread busy
+
+        def encode(codec: Any, arr: np.ndarray, cam: str) -> bytes | Future:
+            where = f"{ep.source_uri}: episode {ep.name!r} frame {n} camera {cam!r}"
+            return pool.submit(_encode, codec.encode, arr, where) if pool else _encode(codec.encode, arr, where)
+
         def emit_ready() -> None:
             while pending and all(r["rgb"] is not None for r in pending[0]):
+                if len(pending) <= ahead and not all(f.done() for r in pending[0] for f in (r["rgb"], r["depth"]) if isinstance(f, Future)):
+                    break
                 for r in pending.popleft():
+                    r["rgb"], r["depth"] = _resolved(r["rgb"]), _resolved(r["depth"])
                     self._frames.add(r, len(r["rgb"]) + len(r["depth"] or b""))
 
         for frame in ep.frames:
@@ -244,7 +284,7 @@ class EpisodeWriter:
                     "width": w,
                     "height": h,
                     "rgb": None,
-                    "depth": depth_codec.encode(depth) if depth is not None else None,
+                    "depth": encode(depth_codec, depth, cam) if depth is not None else None,
                     "intrinsics": None if k is None else np.asarray(k, np.float32).reshape(9).tolist(),
                     "pose": None if pose is None else np.asarray(pose, np.float64).reshape(16).tolist(),
                     "state": None if frame.state is None else np.asarray(frame.state, np.float32).ravel().tolist(),
@@ -256,10 +296,10 @@ class EpisodeWriter:
                     if cam not in encoders:
                         encoders[cam] = rgb_codec.encoder(w, h)
                     waiting[cam].append(row)
-                    for pkt in encoders[cam].add(img):
+                    for pkt in _encode(encoders[cam].add, img, f"{ep.source_uri}: episode {ep.name!r} frame {n} camera {cam!r}"):
                         waiting[cam].popleft()["rgb"] = pkt
                 else:
-                    row["rgb"] = rgb_codec.encode(img)
+                    row["rgb"] = encode(rgb_codec, img, cam)
                 rows.append(row)
                 if cam == cams[0]:
                     summary.add(frame, depth)
@@ -276,6 +316,7 @@ class EpisodeWriter:
         for cam, enc in encoders.items():
             for pkt in enc.flush():
                 waiting[cam].popleft()["rgb"] = pkt
+        ahead = 0  # the end: wait for every encode
         emit_ready()
         if n == 0:
             raise SourceError(f"{ep.source_uri}: episode {ep.name!r} has no frames")

@@ -143,3 +143,43 @@ def test_failed_episode_leaves_nothing(tmp_path):
     assert [e["num_frames"] for e in ds.episodes()] == [10, 10]
     assert ds.frames.count_rows() == 20
     assert d4d.verify(path, full=True).ok
+
+
+@pytest.mark.parametrize("codec", ["jpeg", "png"])
+def test_threaded_encoding_writes_what_inline_encoding_writes(tmp_path, monkeypatch, codec):
+    """Frames encoded on the writer's threads are the bytes, in the order, that inline encoding writes."""
+    import datasets4d.writer as writer
+
+    uri = "synthetic://tabletop?episodes=2&frames=12&seed=5&size=96x64"
+    tables = []
+    for threads in (1, 3):
+        monkeypatch.setattr(writer, "ENCODE_THREADS", threads)
+        path = str(tmp_path / f"t{threads}")
+        d4d.ingest([uri], path, columns={"rgb": {"codec": codec}}, progress=False)
+        tables.append(d4d.open_dataset(path).frames.to_table())
+    assert tables[0].equals(tables[1])
+    assert tables[0].num_rows == 24 and tables[0]["depth"].null_count == 0
+
+
+def test_an_encode_error_on_a_thread_drops_the_episode_whole(tmp_path, monkeypatch):
+    import datasets4d.writer as writer
+
+    monkeypatch.setattr(writer, "ENCODE_THREADS", 2)
+    path = str(tmp_path / "ds")
+    ds = d4d.create_dataset(path, columns={"rgb": {"codec": "jpeg"}})
+    bad = next(SyntheticSource("synthetic://tabletop?episodes=1&frames=10&seed=3&size=64x48").episodes())
+
+    def float_frame_at_6(frames):
+        for i, f in enumerate(frames):
+            if i == 6:
+                f.rgb = {k: v.astype(np.float32) for k, v in f.rgb.items()}
+            yield f
+
+    bad.frames = float_frame_at_6(bad.frames)
+    with ds.writer() as w:
+        with pytest.raises(d4d.D4DError, match=r"episode .* frame 6 camera .*: jpeg: expected uint8"):
+            w.add(bad)
+        w.add(next(SyntheticSource("synthetic://tabletop?episodes=1&frames=5&seed=4&size=64x48").episodes()))
+    ds = d4d.open_dataset(path)
+    assert [e["num_frames"] for e in ds.episodes()] == [5] and ds.frames.count_rows() == 5
+    assert d4d.verify(path, full=True).ok

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import threading
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any, Iterable, Iterator
@@ -86,6 +88,20 @@ class Source:
     def episodes(self) -> Iterator[EpisodeData]:
         """Yield the episodes of the input, each with a lazy frame iterator."""
         raise NotImplementedError
+
+
+def in_background(fn: Any, *args: Any) -> Future:
+    """Run ``fn(*args)`` on a thread of its own, e.g. a file's checksum while the file is scanned."""
+    fut: Future = Future()
+
+    def run() -> None:
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as e:  # handed to whoever asks for the result
+            fut.set_exception(e)
+
+    threading.Thread(target=run, name=f"d4d-{getattr(fn, '__name__', 'background')}", daemon=True).start()
+    return fut
 
 
 def load_sources() -> dict[str, type[Source]]:

@@ -16,7 +16,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from ..errors import SourceError
-from .base import EpisodeData, Source
+from .base import EpisodeData, Source, in_background
 from .ros_messages import (
     COLOUR_ENCODINGS,
     DEPTH_ENCODINGS,
@@ -240,5 +240,5 @@ class McapSource(Source):
     def episodes(self) -> Iterator[EpisodeData]:
         if not Path(self.uri).is_file():
             raise SourceError(f"{self.uri}: no such file")
-        log = McapLog(self.uri)
-        yield build_episode(log, self.kind, self.uri, self.checksum(), self.options)
+        checksum = in_background(file_checksum, self.uri)
+        yield build_episode(McapLog(self.uri), self.kind, self.uri, checksum, self.options)

@@ -24,6 +24,7 @@ import hashlib
 import os
 import sys
 from collections import defaultdict
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -31,7 +32,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from ..errors import SourceError
-from .base import EpisodeData, FrameData, Source
+from .base import EpisodeData, FrameData, Source, in_background
 from .ros_messages import (
     CameraInfoRecord,
     ImageRecord,
@@ -665,8 +666,11 @@ def read_trajectory(path: str, topic: str | None = None, parent: str | None = No
 # ----- the source ----------------------------------------------------------------------------
 
 
-def build_episode(log: MessageLog, source: str, uri: str, checksum: str, options: dict[str, Any]) -> EpisodeData:
-    """Scan a log, plan its episode and return it with a lazy frame iterator (closes the log when done)."""
+def build_episode(log: MessageLog, source: str, uri: str, checksum: Future, options: dict[str, Any]) -> EpisodeData:
+    """Scan a log, plan its episode and return it with a lazy frame iterator (closes the log when done).
+
+    `checksum` is the file's checksum being computed on another thread while the log is scanned.
+    """
     try:
         types = log.topics()
         if not any(log.role(ty) == "image" for ty in types.values()):  # say so before reading the whole log
@@ -674,6 +678,7 @@ def build_episode(log: MessageLog, source: str, uri: str, checksum: str, options
             raise SourceError(f"no image topic in {log.path}; topics: {listing}")
         contents = scan_log(log)
         plan = plan_episode(log, contents, options)
+        source_checksum = checksum.result()
     except BaseException:
         log.close()
         raise
@@ -693,7 +698,7 @@ def build_episode(log: MessageLog, source: str, uri: str, checksum: str, options
         fps=round(fps, 6),
         source=source,
         source_uri=uri,
-        source_checksum=checksum,
+        source_checksum=source_checksum,
         embodiment=options.get("embodiment") or "robot",
         robot_type=options.get("robot_type") or "",
         task=options.get("task") or "",
@@ -727,8 +732,8 @@ class RosbagSource(Source):
 
     def episodes(self) -> Iterator[EpisodeData]:
         path = self._path()
-        log = RosbagLog(path)
-        yield build_episode(log, self.kind, path, self.checksum(), self.options)
+        checksum = in_background(file_checksum, path)
+        yield build_episode(RosbagLog(path), self.kind, path, checksum, self.options)
 
 
 # ----- writing: real bags of the synthetic tabletop scenes (tests, demos, benchmarks) -----
