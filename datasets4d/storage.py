@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -146,7 +147,7 @@ def lock(uri: str, name: str, purpose: str, wait_s: float = 0.0) -> Iterator[Non
     os.makedirs(os.path.dirname(path), exist_ok=True)
     while True:
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            _create_whole(path, info)
             break
         except FileExistsError:
             holder = _read_holder(path)
@@ -158,11 +159,24 @@ def lock(uri: str, name: str, purpose: str, wait_s: float = 0.0) -> Iterator[Non
                 raise WriterBusy(f"{uri}: {name} lock is held by {who}; wait for it to finish or retry with --wait SECONDS")
             time.sleep(0.05)
     try:
-        os.write(fd, info.encode())
-        os.close(fd)
         yield
     finally:
         _remove(path)
+
+
+def _create_whole(path: str, text: str) -> None:
+    """Create `path` holding `text`, or raise FileExistsError; never visible empty or half-written.
+
+    The text goes to a private file first, then a hard link (atomic, refused if `path`
+    exists) publishes it: a writer killed at any point leaves no empty, unowned lock.
+    """
+    tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    try:
+        os.link(tmp, path)
+    finally:
+        os.remove(tmp)
 
 
 def _read_holder(path: str) -> dict | None:

@@ -183,3 +183,13 @@ def test_an_encode_error_on_a_thread_drops_the_episode_whole(tmp_path, monkeypat
     ds = d4d.open_dataset(path)
     assert [e["num_frames"] for e in ds.episodes()] == [5] and ds.frames.count_rows() == 5
     assert d4d.verify(path, full=True).ok
+
+
+def test_a_lock_is_published_whole_and_never_taken_twice(tmp_path):
+    from datasets4d import storage
+
+    path = str(tmp_path / "x.lock")
+    storage._create_whole(path, '{"pid": 1}')
+    with pytest.raises(FileExistsError):
+        storage._create_whole(path, '{"pid": 2}')
+    assert json.loads(open(path).read()) == {"pid": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["x.lock"]
