@@ -7,13 +7,18 @@ import os
 import subprocess
 import sys
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 SMALL_URI = "synthetic://tabletop?episodes=3&frames=20&seed=1&size=96x64&gt=flow"
+# Every Ray cluster the tests start (the fixture's, and those of d4d subprocesses) listens on 127.0.0.1
+# only; Ray reads this at import, and the subprocesses inherit it (datasets4d.engines.ray_engine.LOOPBACK_ENV).
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 
 def run_d4d(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
@@ -64,12 +69,29 @@ def held_out_ds(tmp_path_factory) -> str:
     return ingested(tmp_path_factory, "heldout", HELD_OUT_URI)
 
 
-@pytest.fixture(scope="module")
-def ray_cluster():
-    """A real local 2-CPU Ray cluster, one per test module (start-up costs seconds)."""
+@contextmanager
+def local_ray_cluster() -> Iterator:
+    """Start a real local 2-CPU Ray cluster in this process; shut it down (raylet, workers and all) after."""
     ray = pytest.importorskip("ray")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="lance is not fork-safe")
         ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
-    yield ray
-    ray.shutdown()
+    assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:"), "the test cluster must listen on loopback only"
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A local Ray cluster shared by a test module (start-up costs seconds)."""
+    with local_ray_cluster() as ray:
+        yield ray
+
+
+@pytest.fixture
+def fresh_ray_cluster():
+    """A local Ray cluster for one test: fault tests kill drivers and workers, and what is left of them must not reach the next."""
+    with local_ray_cluster() as ray:
+        yield ray

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -82,7 +83,7 @@ def sorted_rows(ds, name):
     return ds.annotation_table(name).to_table().sort_by(KEY)
 
 
-def test_worker_killed_mid_annotation_is_retried_and_the_result_is_identical(ray_cluster, tmp_path):
+def test_worker_killed_mid_annotation_is_retried_and_the_result_is_identical(fresh_ray_cluster, tmp_path):
     clean, faulty = str(tmp_path / "clean"), str(tmp_path / "faulty")
     d4d.ingest(["synthetic://tabletop?episodes=4&frames=32&seed=8&size=160x120&gt="], clean, progress=False)
     shutil.copytree(clean, faulty)
@@ -97,7 +98,7 @@ def test_worker_killed_mid_annotation_is_retried_and_the_result_is_identical(ray
     assert d4d.verify(faulty, full=True).ok
 
 
-def test_worker_killed_mid_ingest_is_retried_and_the_result_is_identical(ray_cluster, tmp_path):
+def test_worker_killed_mid_ingest_is_retried_and_the_result_is_identical(fresh_ray_cluster, tmp_path):
     uris = [f"synthetic://tabletop?episodes=1&frames=24&seed={s}&size=128x96&gt=flow" for s in range(4)]
     clean, faulty = str(tmp_path / "clean"), str(tmp_path / "faulty")
     d4d.ingest(uris, clean, progress=False, columns=JPEG)
@@ -113,29 +114,58 @@ def test_worker_killed_mid_ingest_is_retried_and_the_result_is_identical(ray_clu
     assert d4d.verify(faulty, full=True).ok
 
 
-def _kill_when(proc: subprocess.Popen, path: str, committed, at_least: int, timeout: float = 120) -> None:
+def _ray_processes() -> str:
+    """This cluster's Ray processes with their state and CPU time: what a stuck run was doing."""
+    lines = []
+    for pid in (int(e) for e in os.listdir("/proc") if e.isdigit()):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                title = f.read().split(b"\0")[0].decode(errors="replace")
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if title.startswith("ray::") and _descends_from(pid, os.getpid()):
+            lines.append(f"pid {pid} {title} state {fields[0]} cpu {(int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK'):.1f} s")
+    return "; ".join(lines) or "none"
+
+
+def _start_driver(cmd: list[str], log: Path) -> subprocess.Popen:
+    """Start a driver process, its stderr to a file: a pipe nobody reads would block it once full (Ray forwards
+    every worker's output to the driver's stderr)."""
+    with open(log, "wb") as err:
+        return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+
+
+def _kill_when(proc: subprocess.Popen, log: Path, path: str, committed, at_least: int, timeout: float = 180) -> None:
     """SIGKILL the driver once `committed(path)` reaches `at_least` (polling the dataset as it is committed)."""
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
+    while proc.poll() is None:
         try:
             if committed(path) >= at_least:
                 break
         except d4d.D4DError:
             pass  # not created yet
+        if time.monotonic() > deadline:
+            ray_now = _ray_processes()
+            proc.kill()
+            proc.wait(timeout=30)
+            err = log.read_text(errors="replace")[-2000:]
+            pytest.fail(f"the driver committed < {at_least} in {timeout:.0f} s; Ray processes: {ray_now}; driver stderr: {err}")
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
 
 
-def test_driver_killed_mid_annotation_keeps_the_last_commit_and_a_rerun_resumes(ray_cluster, tmp_path):
+def test_driver_killed_mid_annotation_keeps_the_last_commit_and_a_rerun_resumes(fresh_ray_cluster, tmp_path):
     path = str(tmp_path / "ds")
     d4d.ingest(["synthetic://tabletop?episodes=10&frames=8&seed=6&size=96x64&gt="], path, progress=False)
-    address = ray_cluster.get_runtime_context().gcs_address
+    address = fresh_ray_cluster.get_runtime_context().gcs_address
     name = "flow.farneback@winsize=31"
     cmd = [sys.executable, "-m", "datasets4d.cli", "annotate", path, "--with", "flow.farneback", "--param", "winsize=31",
            "--engine", "ray", "--address", address, "--workers", "1", "--commit-every", "1", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _kill_when(proc, path, lambda p: len(d4d.open_dataset(p).annotated_episodes(name)), 2)
+    proc = _start_driver(cmd, tmp_path / "driver.err")
+    _kill_when(proc, tmp_path / "driver.err", path, lambda p: len(d4d.open_dataset(p).annotated_episodes(name)), 2)
     ds = d4d.open_dataset(path)
     committed = ds.annotated_episodes(name)
     assert 2 <= len(committed) < 10, "the kill should land mid-run"
@@ -161,13 +191,12 @@ ingest_ray(uris, path, progress=False, address=address, workers=1, commit_every=
 """
 
 
-@pytest.mark.slow  # hung once in a fresh clone (two Ray workers spinning, no commit); run with -m slow until fixed
-def test_driver_killed_mid_ingest_keeps_the_last_commit_and_a_rerun_resumes(ray_cluster, tmp_path):
+def test_driver_killed_mid_ingest_keeps_the_last_commit_and_a_rerun_resumes(fresh_ray_cluster, tmp_path):
     uris = [f"synthetic://tabletop?episodes=1&frames=16&seed={s}&size=96x64&gt=flow" for s in range(8)]
     path, clean = str(tmp_path / "ds"), str(tmp_path / "clean")
-    address = ray_cluster.get_runtime_context().gcs_address
-    proc = subprocess.Popen([sys.executable, "-c", DRIVER, path, address, *uris], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _kill_when(proc, path, lambda p: len(d4d.open_dataset(p).episodes()), 2)
+    address = fresh_ray_cluster.get_runtime_context().gcs_address
+    proc = _start_driver([sys.executable, "-c", DRIVER, path, address, *uris], tmp_path / "driver.err")
+    _kill_when(proc, tmp_path / "driver.err", path, lambda p: len(d4d.open_dataset(p).episodes()), 2)
     ds = d4d.open_dataset(path)
     n = len(ds.episodes())
     assert 2 <= n < 8, "the kill should land mid-run"

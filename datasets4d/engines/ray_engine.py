@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 import time
 import warnings
 from collections import deque
@@ -55,7 +56,15 @@ CALLS_PER_ACTOR = 2  # one running, one queued: the actor never waits for the dr
 # ----- the cluster ---------------------------------------------------------------------------------
 
 
-def _import_ray():
+#: Ray reads this once, at import: "0" makes a cluster started here listen on 127.0.0.1 only
+#: (Ray's single-machine mode) instead of the machine's network address.
+LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+def _import_ray(local: bool = False):
+    """Import Ray; for a cluster this process starts itself, one reachable from this machine only."""
+    if local and "ray" not in sys.modules:
+        os.environ.setdefault(LOOPBACK_ENV, "0")  # Ray has no authentication: do not expose a private cluster
     try:
         import ray
     except ImportError:  # pragma: no cover - ray is a dependency; a trimmed install may lack it
@@ -70,7 +79,7 @@ def cluster(address: str | None = None, num_cpus: int | None = None, num_gpus: i
     A cluster started or connected here is shut down (disconnected) on exit; one that was
     already initialised (e.g. by a test fixture or a notebook) is left running.
     """
-    ray = _import_ray()
+    ray = _import_ray(local=address is None)
     if ray.is_initialized():
         yield ray
         return
@@ -257,7 +266,6 @@ def task_memory_start() -> float:
 def task_memory_peak() -> float:
     """Peak RSS in MB since :func:`task_memory_start` (Linux; 0 elsewhere)."""
     return _status_mb("VmHWM")
-
 
 
 def annotate_episode_task(uri: str, commit: int, episode: int, plugin: str, params: dict, table_uri: str,
