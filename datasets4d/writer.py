@@ -247,13 +247,16 @@ class EpisodeWriter:
         state_dim = action_dim = 0
 
         pool = encode_pool()
-        ahead = 4 * ENCODE_THREADS  # frames being encoded at most: bounds memory, keeps every thread busy
+        window = 4 * ENCODE_THREADS  # frames being encoded at most: bounds memory, keeps every thread busy
+
+        def where(cam: str) -> str:
+            return f"{ep.source_uri}: episode {ep.name!r} frame {n} camera {cam!r}"
 
         def encode(codec: Any, arr: np.ndarray, cam: str) -> bytes | Future:
-            where = f"{ep.source_uri}: episode {ep.name!r} frame {n} camera {cam!r}"
-            return pool.submit(_encode, codec.encode, arr, where) if pool else _encode(codec.encode, arr, where)
+            return pool.submit(_encode, codec.encode, arr, where(cam)) if pool else _encode(codec.encode, arr, where(cam))
 
-        def emit_ready() -> None:
+        def emit_ready(ahead: int) -> None:
+            """Buffer the leading frames whose bytes are all there, waiting for encodes only beyond `ahead` frames."""
             while pending and all(r["rgb"] is not None for r in pending[0]):
                 if len(pending) <= ahead and not all(f.done() for r in pending[0] for f in (r["rgb"], r["depth"]) if isinstance(f, Future)):
                     break
@@ -296,7 +299,7 @@ class EpisodeWriter:
                     if cam not in encoders:
                         encoders[cam] = rgb_codec.encoder(w, h)
                     waiting[cam].append(row)
-                    for pkt in _encode(encoders[cam].add, img, f"{ep.source_uri}: episode {ep.name!r} frame {n} camera {cam!r}"):
+                    for pkt in _encode(encoders[cam].add, img, where(cam)):
                         waiting[cam].popleft()["rgb"] = pkt
                 else:
                     row["rgb"] = encode(rgb_codec, img, cam)
@@ -309,15 +312,14 @@ class EpisodeWriter:
             if frame.action is not None:
                 action_dim = len(rows[0]["action"])
             pending.append(rows)
-            emit_ready()
+            emit_ready(window)
             n += 1
             if self._buffered_bytes() > self.flush_bytes:
                 self._flush()
         for cam, enc in encoders.items():
             for pkt in enc.flush():
                 waiting[cam].popleft()["rgb"] = pkt
-        ahead = 0  # the end: wait for every encode
-        emit_ready()
+        emit_ready(0)  # the end: wait for every encode
         if n == 0:
             raise SourceError(f"{ep.source_uri}: episode {ep.name!r} has no frames")
         if pending:

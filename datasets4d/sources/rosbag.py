@@ -210,9 +210,12 @@ def file_checksum(path: str) -> str:
     for f in files:
         if p.is_dir():
             h.update(str(f.relative_to(p)).encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        try:
+            with open(f, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        except OSError as e:
+            raise SourceError(f"{f}: cannot read: {e.strerror or e}") from None
     return h.hexdigest()
 
 
