@@ -491,6 +491,20 @@ def annotate(
     return reports
 
 
+def episodes_to_do(ds: Dataset, name: str, only: list[int] | None, rep: StageReport) -> list[int]:
+    """Episodes of `ds` (of `only`, when given) not yet in annotation `name`; counts the covered ones in `rep`."""
+    rows = ds.episodes()
+    if only is not None:
+        wanted = set(only)
+        rows = [r for r in rows if r["episode"] in wanted]
+    have = ds.annotated_episodes(name)
+    rep.already = sum(r["episode"] in have for r in rows)
+    todo = [int(r["episode"]) for r in rows if r["episode"] not in have]
+    if not todo:
+        rep.message = f"{name}: nothing to do ({rep.already} episodes already annotated)"
+    return todo
+
+
 def run_stage(uri: str, stage: Stage, workers: int = 1, progress: bool = True, commit_every: int = 8,
               commit_seconds: float = 60.0, only: list[int] | None = None) -> StageReport:
     """Annotate every episode not yet covered by `stage.name`, committing in batches."""
@@ -500,14 +514,8 @@ def run_stage(uri: str, stage: Stage, workers: int = 1, progress: bool = True, c
     t0 = time.perf_counter()
     with storage.lock(uri, f"annotate.{stage.name}", f"annotate {stage.name}", wait_s=0.0):
         ds = Dataset.open(uri)
-        rows = ds.episodes()
-        if only is not None:
-            rows = [r for r in rows if r["episode"] in set(only)]
-        have = ds.annotated_episodes(stage.name)
-        rep.already = sum(r["episode"] in have for r in rows)
-        todo = [r for r in rows if r["episode"] not in have]
+        todo = episodes_to_do(ds, stage.name, only, rep)
         if not todo:
-            rep.message = f"{stage.name}: nothing to do ({rep.already} episodes already annotated)"
             return rep
         entry = _entry(stage, ds.annotations().get(stage.name))
         schema = annotation_table_schema(entry)
@@ -519,16 +527,15 @@ def run_stage(uri: str, stage: Stage, workers: int = 1, progress: bool = True, c
         try:
             args = (uri, ds.version)
             if workers <= 1:
-                for r in todo:
-                    collect(_work(*args, r["episode"], stage.plugin, params, table_uri, schema))
+                for e in todo:
+                    collect(_work(*args, e, stage.plugin, params, table_uri, schema))
             else:
                 with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
                     queue = list(todo)
                     running = set()
                     while queue or running:
                         while queue and len(running) < 2 * workers:  # bounded: a few episodes in flight
-                            r = queue.pop(0)
-                            running.add(pool.submit(_work, *args, r["episode"], stage.plugin, params, table_uri, schema))
+                            running.add(pool.submit(_work, *args, queue.pop(0), stage.plugin, params, table_uri, schema))
                         finished, running = wait(running, return_when=FIRST_COMPLETED)
                         for f in finished:
                             collect(f.result())

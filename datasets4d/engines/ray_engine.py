@@ -347,20 +347,14 @@ def run_stage_ray(ray, uri: str, stage: Any, *, workers: int | None = None, prog
     """Annotate every episode not yet covered by `stage.name` on Ray, committing in batches on the driver."""
     from tqdm import tqdm
 
-    from ..annotate import CommitBatcher, EpisodeOutput, _entry
+    from ..annotate import CommitBatcher, EpisodeOutput, _entry, episodes_to_do
 
     rep = RayStageReport(stage.plugin, stage.name)
     t0 = time.perf_counter()
     with storage.lock(uri, f"annotate.{stage.name}", f"annotate {stage.name} (ray)", wait_s=0.0):
         ds = Dataset.open(uri)
-        rows = ds.episodes()
-        if only is not None:
-            rows = [r for r in rows if r["episode"] in set(only)]
-        have = ds.annotated_episodes(stage.name)
-        rep.already = sum(r["episode"] in have for r in rows)
-        todo = [int(r["episode"]) for r in rows if r["episode"] not in have]
+        todo = episodes_to_do(ds, stage.name, only, rep)
         if not todo:
-            rep.message = f"{stage.name}: nothing to do ({rep.already} episodes already annotated)"
             return rep
         available = cluster_resources(ray)
         res = stage_resources(stage.annotator, overrides, available)
