@@ -98,6 +98,26 @@ def test_worker_killed_mid_annotation_is_retried_and_the_result_is_identical(fre
     assert d4d.verify(faulty, full=True).ok
 
 
+def test_actor_killed_mid_episode_is_restarted_and_the_result_is_identical(fresh_ray_cluster, tmp_path):
+    """A learned annotator's actor SIGKILLed inside an episode: Ray restarts it, the call is retried, nothing differs."""
+    pytest.importorskip("transformers")
+    from annotators.models.random_init import depth_anything
+
+    params = {"weights": depth_anything(tmp_path / "tiny-da"), "input_size": 70}
+    clean, faulty = str(tmp_path / "clean"), str(tmp_path / "faulty")
+    d4d.ingest(["synthetic://tabletop?episodes=4&frames=24&seed=3&size=96x64&gt="], clean, progress=False)
+    shutil.copytree(clean, faulty)
+    annotate_ray(clean, ["depth.mono"], params, progress=False, workers=2)  # the uninterrupted run, same actors' threads
+    killer = WorkerKiller("AnnotatorActor.run", after=0.05)
+    killer.start()
+    rep = annotate_ray(faulty, ["depth.mono"], params, progress=False, workers=2, commit_every=2)[0]
+    killer.join()
+    assert killer.killed is not None, "no actor was killed"
+    assert sorted(rep.done) == [0, 1, 2, 3] and not rep.failed, rep
+    assert sorted_rows(d4d.open_dataset(clean), rep.name).equals(sorted_rows(d4d.open_dataset(faulty), rep.name))
+    assert d4d.verify(faulty, full=True).ok
+
+
 def test_worker_killed_mid_ingest_is_retried_and_the_result_is_identical(fresh_ray_cluster, tmp_path):
     uris = [f"synthetic://tabletop?episodes=1&frames=24&seed={s}&size=128x96&gt=flow" for s in range(4)]
     clean, faulty = str(tmp_path / "clean"), str(tmp_path / "faulty")
