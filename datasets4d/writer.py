@@ -34,17 +34,17 @@ HISTORY_KEEP = 200
 #: the codecs release the GIL, so encoding overlaps decoding. D4D_ENCODE_THREADS overrides (1 = inline).
 ENCODE_THREADS = int(os.environ.get("D4D_ENCODE_THREADS") or min(4, os.cpu_count() or 1))
 
-_pool: tuple[int, ThreadPoolExecutor] | None = None
+_pools: dict[tuple[int, int], ThreadPoolExecutor] = {}
 
 
-def encode_pool() -> ThreadPoolExecutor | None:
-    """This process's frame-encoding threads (made again after a fork), or None when encoding inline."""
-    global _pool
-    if ENCODE_THREADS <= 1:
+def encode_pool(threads: int) -> ThreadPoolExecutor | None:
+    """This process's pool of `threads` frame-encoding threads (made again after a fork); None: encode inline."""
+    if threads <= 1:
         return None
-    if _pool is None or _pool[0] != os.getpid():
-        _pool = (os.getpid(), ThreadPoolExecutor(ENCODE_THREADS, thread_name_prefix="d4d-encode"))
-    return _pool[1]
+    key = (os.getpid(), threads)
+    if key not in _pools:
+        _pools[key] = ThreadPoolExecutor(threads, thread_name_prefix="d4d-encode")
+    return _pools[key]
 
 
 def _encode(fn: Callable[[np.ndarray], Any], arr: np.ndarray, where: str) -> Any:
@@ -172,8 +172,10 @@ class EpisodeWriter:
     (e.g. once per source file): each call is one atomic commit.
     """
 
-    def __init__(self, ds: Dataset, purpose: str = "write", wait_s: float = 0.0, flush_bytes: int = 64 << 20) -> None:
+    def __init__(self, ds: Dataset, purpose: str = "write", wait_s: float = 0.0, flush_bytes: int = 64 << 20,
+                 encode_threads: int | None = None) -> None:
         self.ds = ds
+        self.encode_threads = ENCODE_THREADS if encode_threads is None else encode_threads
         self.purpose = purpose
         self.wait_s = wait_s
         self.flush_bytes = flush_bytes
@@ -246,8 +248,8 @@ class EpisodeWriter:
         has_depth = has_pose = False
         state_dim = action_dim = 0
 
-        pool = encode_pool()
-        window = 4 * ENCODE_THREADS  # frames being encoded at most: bounds memory, keeps every thread busy
+        pool = encode_pool(self.encode_threads)
+        window = 4 * self.encode_threads  # frames being encoded at most: bounds memory, keeps every thread busy
 
         def where(cam: str) -> str:
             return f"{ep.source_uri}: episode {ep.name!r} frame {n} camera {cam!r}"

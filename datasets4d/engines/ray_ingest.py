@@ -103,7 +103,8 @@ class FragmentWriter(EpisodeWriter):
     """
 
     def __init__(self, ds: Dataset, flush_bytes: int = FLUSH_BYTES) -> None:
-        super().__init__(ds, purpose="ray ingest worker", flush_bytes=flush_bytes)
+        # one CPU per task (Ray's reservation): encode on the task's own thread, as many tasks share a node
+        super().__init__(ds, purpose="ray ingest worker", flush_bytes=flush_bytes, encode_threads=1)
         self._next_row = 0
         self._frames = TableBuffer(ds.table_uri("frames"), FRAMES_SCHEMA)
         self._ann = {}
