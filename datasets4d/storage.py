@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import socket
@@ -175,6 +176,16 @@ def _create_whole(path: str, text: str) -> None:
         f.write(text)
     try:
         os.link(tmp, path)
+    except FileExistsError:
+        raise
+    except OSError as e:  # a filesystem without hard links (FAT, some FUSE mounts): exclusive create, then write
+        if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK):
+            raise
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        try:
+            os.write(fd, text.encode())
+        finally:
+            os.close(fd)
     finally:
         os.remove(tmp)
 

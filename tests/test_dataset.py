@@ -193,3 +193,19 @@ def test_a_lock_is_published_whole_and_never_taken_twice(tmp_path):
     with pytest.raises(FileExistsError):
         storage._create_whole(path, '{"pid": 2}')
     assert json.loads(open(path).read()) == {"pid": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["x.lock"]
+
+
+def test_a_lock_on_a_filesystem_without_hard_links_falls_back_to_an_exclusive_create(tmp_path, monkeypatch):
+    import errno
+
+    from datasets4d import storage
+
+    def no_links(src, dst):
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(storage.os, "link", no_links)
+    path = str(tmp_path / "x.lock")
+    storage._create_whole(path, '{"pid": 1}')
+    with pytest.raises(FileExistsError):
+        storage._create_whole(path, '{"pid": 2}')
+    assert json.loads(open(path).read()) == {"pid": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["x.lock"]
