@@ -13,12 +13,16 @@ from typing import Iterator
 
 import pytest
 
+from datasets4d.engines.ray_engine import LOCAL_CLUSTER_ENV
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 SMALL_URI = "synthetic://tabletop?episodes=3&frames=20&seed=1&size=96x64&gt=flow"
-# Every Ray cluster the tests start (the fixture's, and those of d4d subprocesses) listens on 127.0.0.1
-# only; Ray reads this at import, and the subprocesses inherit it (datasets4d.engines.ray_engine.LOOPBACK_ENV).
-os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+# Every Ray cluster the tests start (the fixture's, and those of d4d subprocesses) is set up as d4d sets up
+# a local cluster (listening on 127.0.0.1 only, no idle-worker retiring; see LOCAL_CLUSTER_ENV). Ray reads
+# these at import and the raylet and subprocesses inherit them, so they are set before anything imports Ray.
+for _k, _v in LOCAL_CLUSTER_ENV.items():
+    os.environ.setdefault(_k, _v)
 
 
 def run_d4d(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:

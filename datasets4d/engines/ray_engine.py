@@ -56,15 +56,20 @@ CALLS_PER_ACTOR = 2  # one running, one queued: the actor never waits for the dr
 # ----- the cluster ---------------------------------------------------------------------------------
 
 
-#: Ray reads this once, at import: "0" makes a cluster started here listen on 127.0.0.1 only
-#: (Ray's single-machine mode) instead of the machine's network address.
-LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+#: Settings for a cluster this process starts itself, read by Ray from the environment (the raylet
+#: inherits it). RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 (read at import): listen on 127.0.0.1 only, Ray's
+#: single-machine mode, as Ray has no authentication. RAY_kill_idle_workers_interval_ms=0: the raylet
+#: does not retire idle workers during a run; a worker exiting gracefully can hang for minutes with
+#: gRPC's thread-pool "lifeguard" thread spinning at 100 % CPU (seen here: two such workers starved a
+#: 2-core machine; gRPC fixed the busy loop upstream, grpc/grpc#39258), and idle workers are reused anyway.
+LOCAL_CLUSTER_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_kill_idle_workers_interval_ms": "0"}
 
 
 def _import_ray(local: bool = False):
-    """Import Ray; for a cluster this process starts itself, one reachable from this machine only."""
+    """Import Ray; for a cluster this process starts itself, set up as LOCAL_CLUSTER_ENV says."""
     if local and "ray" not in sys.modules:
-        os.environ.setdefault(LOOPBACK_ENV, "0")  # Ray has no authentication: do not expose a private cluster
+        for k, v in LOCAL_CLUSTER_ENV.items():
+            os.environ.setdefault(k, v)
     try:
         import ray
     except ImportError:  # pragma: no cover - ray is a dependency; a trimmed install may lack it
