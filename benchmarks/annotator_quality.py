@@ -132,39 +132,17 @@ def bench_synthetic(tmp: str, size: str, episodes: int, frames: int) -> dict:
             "kissicp_visual_init": mean(acc["rpe"]), "kissicp_velocity_init": mean(acc["rpe_velocity"])}
 
 
-def slambook_episode() -> tuple[EpisodeData, np.ndarray]:
-    root = DATA / "rgbd" / "slambook2_rgbd_5frames"
-
-    def pose(line: str) -> np.ndarray:
-        tx, ty, tz, x, y, z, w = map(float, line.split())
-        T = np.eye(4)
-        T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
-        T[:3, 3] = [tx, ty, tz]
-        return T
-
-    gt = np.stack([pose(line) for line in (root / "pose.txt").read_text().splitlines() if line.strip()])
-    K = np.array([[518.0, 0, 325.5], [0, 519.0, 253.5], [0, 0, 1]])
-    frames = [FrameData(timestamp=(i - 1) / 30,
-                        rgb={"rgbd": cv2.cvtColor(cv2.imread(str(root / "color" / f"{i}.png")), cv2.COLOR_BGR2RGB)},
-                        depth={"rgbd": cv2.imread(str(root / "depth" / f"{i}.pgm"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000},
-                        intrinsics={"rgbd": K}) for i in range(1, 6)]
-    return EpisodeData(name="slambook2", cameras=["rgbd"], frames=frames, fps=30.0, source="bench",
-                       source_uri=str(root), embodiment="human"), gt
-
-
 def bench_slambook(tmp: str) -> dict:
     out = {}
     for codec in ("png", "h264"):
         path = os.path.join(tmp, f"slambook-{codec}")
-        ds = d4d.create_dataset(path, columns={"rgb": {"codec": codec}} if codec == "png" else None)
-        ep, gt = slambook_episode()
-        with ds.writer() as w:
-            w.add(ep)
+        # the images source reads color/, depth/ (mm) and the ground-truth pose.txt (camera-to-world)
+        d4d.ingest([str(DATA / "rgbd" / "slambook2_rgbd_5frames")], path, intrinsics="518,519,325.5,253.5",
+                   columns={"rgb": {"codec": codec}} if codec == "png" else None, progress=False)
+        gt = d4d.open_dataset(path).read_window(0, "cam0", 0, 5, ["pose"])["pose"]
         for init in ("visual", "velocity"):
             name = annotate(path, ["pose.kissicp"], {"init": init}, progress=False)[0].name
-            est = d4d.open_dataset(path).read_window(0, "rgbd", 0, 5, [f"{name}/pose"])[f"{name}/pose"]
+            est = d4d.open_dataset(path).read_window(0, "cam0", 0, 5, [f"{name}/pose"])[f"{name}/pose"]
             out[f"rgb={codec} init={init}"] = relative_pose_error(est, gt)
     return out
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -13,7 +12,6 @@ from annotators.masks import mask_iou
 from annotators.pose import relative_pose_error
 from annotators.sceneflow import epe3d
 from datasets4d.annotate import annotate
-from datasets4d.sources.base import EpisodeData, FrameData
 
 GT_URI = "synthetic://tabletop?episodes=2&frames=6&seed=31&size=96x64&gt=flow,sceneflow,mask"
 
@@ -85,37 +83,17 @@ def test_kissicp_on_synthetic_scenes(tmp_path):
     assert ds.annotations()["pose.kissicp"]["provenance"]["model_id"].startswith("kiss-icp")
 
 
-def slambook_episode(root: Path) -> tuple[EpisodeData, np.ndarray]:
-    """slambook2's 5 RGB-D frames (depth in mm) as one episode, and the ground-truth camera-to-world poses."""
-    def pose(line: str) -> np.ndarray:
-        tx, ty, tz, x, y, z, w = map(float, line.split())
-        T = np.eye(4)
-        T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
-        T[:3, 3] = [tx, ty, tz]
-        return T
-
-    gt = np.stack([pose(line) for line in (root / "pose.txt").read_text().splitlines() if line.strip()])
-    K = np.array([[518.0, 0, 325.5], [0, 519.0, 253.5], [0, 0, 1]])
-    frames = []
-    for i in range(1, 6):
-        rgb = cv2.cvtColor(cv2.imread(str(root / "color" / f"{i}.png")), cv2.COLOR_BGR2RGB)
-        depth = cv2.imread(str(root / "depth" / f"{i}.pgm"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
-        frames.append(FrameData(timestamp=(i - 1) / 30, rgb={"rgbd": rgb}, depth={"rgbd": depth}, intrinsics={"rgbd": K}))
-    ep = EpisodeData(name="slambook2", cameras=["rgbd"], frames=frames, fps=30.0, source="test", source_uri=str(root),
-                     embodiment="human")
-    return ep, gt
+def ingest_slambook(root: Path, path: str) -> np.ndarray:
+    """Ingest slambook2's 5 RGB-D frames (the images source reads color/, depth/ in mm and pose.txt); the GT c2w poses."""
+    d4d.ingest([str(root)], path, intrinsics="518,519,325.5,253.5", progress=False)
+    return d4d.open_dataset(path).read_window(0, "cam0", 0, 5, ["pose"])["pose"]
 
 
 def test_kissicp_on_real_rgbd_frames(shared_data, tmp_path):
-    ep, gt = slambook_episode(shared_data / "rgbd" / "slambook2_rgbd_5frames")
     path = str(tmp_path / "ds")
-    ds = d4d.create_dataset(path)
-    with ds.writer() as w:
-        w.add(ep)
+    gt = ingest_slambook(shared_data / "rgbd" / "slambook2_rgbd_5frames", path)
     annotate(path, ["pose.kissicp"], progress=False)
-    est = d4d.open_dataset(path).read_window(0, "rgbd", 0, 5, ["pose.kissicp/pose"])["pose.kissicp/pose"]
+    est = d4d.open_dataset(path).read_window(0, "cam0", 0, 5, ["pose.kissicp/pose"])["pose.kissicp/pose"]
     m = relative_pose_error(est, gt)
     print(f"pose.kissicp slambook2 RPE {m['rpe_trans_cm']:.2f} cm / {m['rpe_rot_deg']:.2f} deg (GT step {m['gt_step_cm']:.1f} cm)")
     assert m["rpe_trans_cm"] < 8.0 and m["rpe_rot_deg"] < 1.5  # steps of ~50 cm and 15 deg: the visual first guess matters
