@@ -336,4 +336,14 @@ def prepare_transformers() -> None:
             _TV_LIB = False  # already defined (torchvision with its own ops, or lerobot_compat)
 
 
+def import_transformers() -> Any:
+    """`transformers`, prepared as above, with its warnings and download progress bars off (models load offline)."""
+    prepare_transformers()
+    import transformers
+
+    transformers.logging.set_verbosity_error()
+    transformers.logging.disable_progress_bar()
+    return transformers
+
+
 _TV_LIB: Any = None

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import Annotator, AnnotatorError, EpisodeContext, prepare_transformers, torch_device
+from .base import Annotator, AnnotatorError, EpisodeContext, import_transformers, torch_device
 
 CAPTION_BYTES = 4096
 CAPTION_OUT = {"caption": {"codec": "raw", "dtype": "uint8", "shape": [CAPTION_BYTES], "compress": True}}
@@ -141,12 +141,9 @@ class VlmCaption(Annotator):
         return info
 
     def setup(self) -> None:
-        prepare_transformers()
-        import transformers
+        import_transformers()
         from transformers import AutoModelForImageTextToText, AutoProcessor
 
-        transformers.logging.set_verbosity_error()
-        transformers.logging.disable_progress_bar()
         path = self.weights_path()
         try:
             self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)

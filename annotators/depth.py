@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import Annotator, AnnotatorError, EpisodeContext, Input, SkipEpisode, prepare_transformers, torch_device
+from .base import Annotator, AnnotatorError, EpisodeContext, Input, SkipEpisode, import_transformers, torch_device
 
 DEPTH_OUT = {"depth": {"codec": "depth16"}}
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -287,12 +287,8 @@ class MonoDepth(Annotator):
                               "to align to (use a metric model, or --param reference=ANNOTATION)")
 
     def setup(self) -> None:
-        prepare_transformers()
-        import transformers
+        import_transformers()
         from transformers import AutoModelForDepthEstimation
-
-        transformers.logging.set_verbosity_error()
-        transformers.logging.disable_progress_bar()
 
         path = self.weights_path()
         try:

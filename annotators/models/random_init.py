@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..base import prepare_transformers
+from ..base import import_transformers, prepare_transformers
 
 #: Depth Anything V2 Small (ViT-S/14 backbone, DPT head) and a tiny variant for tests.
 DEPTH_ANYTHING_SIZES = {
@@ -22,12 +22,10 @@ DEPTH_ANYTHING_SIZES = {
 
 def depth_anything(path: str | Path, size: str = "tiny", depth_type: str = "relative", seed: int = 0) -> str:
     """A random DepthAnythingForDepthEstimation saved at `path` (config.json + model.safetensors)."""
-    prepare_transformers()
+    import_transformers()
     import torch
-    import transformers
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
 
-    transformers.logging.disable_progress_bar()
     s = DEPTH_ANYTHING_SIZES[size]
     layers = s["backbone"]["num_hidden_layers"]
     stages = [f"stage{i}" for i in (range(1, 5) if layers == 4 else (3, 6, 9, 12))]  # DA-V2 taps layers 3, 6, 9, 12
@@ -57,14 +55,12 @@ def qwen3_vl(path: str | Path, corpus: list[str] | None = None, seed: int = 0) -
     Saves the model, the tokenizer, the image/video processors and the chat template, so
     AutoProcessor / AutoModelForImageTextToText load it with local_files_only.
     """
-    prepare_transformers()
+    import_transformers()
     import torch
-    import transformers
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import (PreTrainedTokenizerFast, Qwen2VLImageProcessor, Qwen3VLConfig,
                               Qwen3VLForConditionalGeneration, Qwen3VLProcessor, Qwen3VLVideoProcessor)
 
-    transformers.logging.disable_progress_bar()
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
