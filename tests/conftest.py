@@ -31,6 +31,13 @@ def run_d4d(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProce
     return subprocess.run([sys.executable, "-m", "datasets4d.cli", *args], capture_output=True, text=True, timeout=timeout, env=env, **kw)
 
 
+def exported_with_cli(ds: str, fmt: str, out: Path, *extra: str) -> Path:
+    """Export the dataset `ds` to `out` with the real `d4d export` CLI (the test fails on a non-zero exit)."""
+    r = run_d4d("export", ds, "--format", fmt, "--out", str(out), *extra)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED_DATA.exists():

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import run_d4d
+from conftest import exported_with_cli, run_d4d
 from datasets4d import open_dataset
 
 URI = "synthetic://tabletop?episodes=3&frames=12&seed=7&size=96x64&gt=flow"
@@ -20,10 +20,7 @@ def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("lerobot")
     ds = str(root / "ds")
     ingest([URI], ds, progress=False)
-    out = root / "lr"
-    r = run_d4d("export", ds, "--format", "lerobot", "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    return ds, out
+    return ds, exported_with_cli(ds, "lerobot", root / "lr")
 
 
 def test_lerobot_loads_identical_values(exported, monkeypatch, tmp_path):

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import run_d4d
+from conftest import exported_with_cli
 from datasets4d import ingest, open_dataset
 from datasets4d.export.colorize import depth_to_u8, flow_to_rgb
 from datasets4d.export.rynnworld4d import apply_crop, crop_intrinsics, crop_transform
@@ -21,10 +21,7 @@ def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("rynn")
     ds = str(root / "ds")
     ingest([URI], ds, progress=False)
-    out = root / "rw"
-    r = run_d4d("export", ds, "--format", "rynnworld4d", "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    return ds, out
+    return ds, exported_with_cli(ds, "rynnworld4d", root / "rw")
 
 
 def test_videos_depth_flow_and_captions(exported):

@@ -10,17 +10,14 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import run_d4d
+from conftest import exported_with_cli, run_d4d
 from datasets4d import open_dataset
 from datasets4d.codecs import from_spec
 
 
 @pytest.fixture(scope="module")
 def exported(small_ds, tmp_path_factory):
-    out = tmp_path_factory.mktemp("wds") / "shards"
-    r = run_d4d("export", small_ds, "--format", "webdataset", "--out", str(out), "--shard-size", "25")
-    assert r.returncode == 0, r.stderr
-    return small_ds, out
+    return small_ds, exported_with_cli(small_ds, "webdataset", tmp_path_factory.mktemp("wds") / "shards", "--shard-size", "25")
 
 
 def _samples(out):
