@@ -115,28 +115,34 @@ def test_raw_header_round_trip():
     assert np.array_equal(decode_raw(encode_raw("state", np.array([1, 2, 3.5]), 0))[2], [1, 2, 3.5])
 
 
-def test_full_buffer_drops_oldest_and_counts(rendered):
-    """In one process, a real zenoh publisher and recorder; the recorder does not drain while 10
-    frames arrive, so a 3-sample buffer keeps the newest 3 and counts 7 drops."""
+def publish_to(rec: ZenohRecorder, port: int, images: list[np.ndarray], read):
+    """Start `rec`, publish `images` (10 fps stamps) to its KEY/cam0/image from a zenoh session of this process
+    connected to `port`, wait until all arrived, stop it and return `read(rec)`; closes both sessions."""
     import zenoh
 
-    port = free_port()
-    rec = ZenohRecorder("test/buf", zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]), buffer=3, settle_s=0.0)
     rec.start()
     pub_session = zenoh.open(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
-        pub = pub_session.declare_publisher("test/buf/cam0/image", congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = pub_session.declare_publisher(f"{rec.key}/cam0/image", congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.7)
-        for i in range(10):
-            pub.put(encode_raw("rgb8", rendered[i % FRAMES].rgb, 10**9 + i * 100_000_000))
+        for i, img in enumerate(images):
+            pub.put(encode_raw("rgb8", img, 10**9 + i * 100_000_000))
         deadline = time.monotonic() + 10
-        while rec.stats["cam0/image"].received < 10 and time.monotonic() < deadline:
+        while rec.stats["cam0/image"].received < len(images) and time.monotonic() < deadline:
             time.sleep(0.05)
         rec.stop()
-        frames = list(rec.frames())
+        return read(rec)
     finally:
         pub_session.close()
         rec.close()
+
+
+def test_full_buffer_drops_oldest_and_counts(rendered):
+    """In one process, a real zenoh publisher and recorder; the recorder does not drain while 10
+    frames arrive, so a 3-sample buffer keeps the newest 3 and counts 7 drops."""
+    port = free_port()
+    rec = ZenohRecorder("test/buf", zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]), buffer=3, settle_s=0.0)
+    frames = publish_to(rec, port, [rendered[i % FRAMES].rgb for i in range(10)], lambda r: list(r.frames()))
     assert rec.stats["cam0/image"].received == 10 and rec.stats["cam0/image"].dropped_buffer_full == 7
     assert [f.timestamp for f in frames] == pytest.approx([0.0, 0.1, 0.2])
     assert all(np.array_equal(f.rgb["cam0"], rendered[i % FRAMES].rgb) for f, i in zip(frames, (7, 8, 9)))
@@ -156,23 +162,7 @@ def test_record_bad_source_and_nothing_heard(tmp_path):
 
 def test_episode_seconds_cuts_the_recording(rendered):
     """--episode-seconds 0.35 at 10 fps: frames 0-3 form the first episode, 4-7 the second."""
-    import zenoh
-
     port = free_port()
     rec = ZenohRecorder("test/cut", zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]), settle_s=0.0, episode_seconds=0.35)
-    rec.start()
-    pub_session = zenoh.open(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
-    try:
-        pub = pub_session.declare_publisher("test/cut/cam0/image", congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.7)
-        for i in range(FRAMES):
-            pub.put(encode_raw("rgb8", rendered[i].rgb, 10**9 + i * 100_000_000))
-        deadline = time.monotonic() + 10
-        while rec.stats["cam0/image"].received < FRAMES and time.monotonic() < deadline:
-            time.sleep(0.05)
-        rec.stop()
-        episodes = [[f.timestamp for f in ep.frames] for ep in rec.episodes()]
-    finally:
-        pub_session.close()
-        rec.close()
+    episodes = publish_to(rec, port, [r.rgb for r in rendered], lambda r: [[f.timestamp for f in ep.frames] for ep in r.episodes()])
     assert episodes == [pytest.approx([0.0, 0.1, 0.2, 0.3])] * 2
