@@ -38,6 +38,17 @@ def exported_with_cli(ds: str, fmt: str, out: Path, *extra: str) -> Path:
     return out
 
 
+@pytest.fixture
+def torch_one_thread():
+    """Tiny models run fastest (and least disturbed by other jobs) on one torch thread; restored after."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED_DATA.exists():

@@ -13,12 +13,7 @@ from trainers.evaluate import evaluate_policy
 from trainers.loop import load_policy, load_world_model, train
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def test_defaults_are_four_euler_steps_and_chunks_of_ten():

@@ -19,13 +19,7 @@ from trainers.text import HashedTextEmbedding, caption_ids
 from trainers.world_model import TriBranchWorldModel
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest (and least disturbed by other jobs) on one thread."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def test_loss_falls_through_three_phases_and_evaluates(train_ds, held_out_ds, tmp_path):
