@@ -31,6 +31,17 @@ def run_d4d(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProce
     return subprocess.run([sys.executable, "-m", "datasets4d.cli", *args], capture_output=True, text=True, timeout=timeout, env=env, **kw)
 
 
+def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    """Assert a CLI run failed with exactly one `d4d: error:` line (holding every needle) and no traceback."""
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("d4d: error:")]
+    assert len(lines) == 1, proc.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]
+
+
 def exported_with_cli(ds: str, fmt: str, out: Path, *extra: str) -> Path:
     """Export the dataset `ds` to `out` with the real `d4d export` CLI (the test fails on a non-zero exit)."""
     r = run_d4d("export", ds, "--format", fmt, "--out", str(out), *extra)

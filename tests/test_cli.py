@@ -7,16 +7,7 @@ import shutil
 import subprocess
 import sys
 
-from conftest import SMALL_URI, run_d4d
-
-
-def _one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr, proc.stderr
-    lines = [l for l in proc.stderr.splitlines() if l.startswith("d4d: error:")]
-    assert len(lines) == 1, proc.stderr
-    for n in needles:
-        assert n in lines[0], lines[0]
+from conftest import SMALL_URI, one_line_error, run_d4d
 
 
 def test_info_json_keys(small_ds):
@@ -45,11 +36,11 @@ def test_verify_exit_codes(small_ds, tmp_path):
 
 
 def test_bad_input_gives_one_line_errors(tmp_path, small_ds):
-    _one_line_error(run_d4d("ingest", "ftp://host/x.mp4", "--into", str(tmp_path / "a")), "ftp://")
-    _one_line_error(run_d4d("ingest", str(tmp_path / "missing.mp4"), "--into", str(tmp_path / "a")), "missing.mp4", "no such file")
-    _one_line_error(run_d4d("info", str(tmp_path / "nothing")), "does not exist")
-    _one_line_error(run_d4d("ingest", "synthetic://tabletop?episodes=x", "--into", str(tmp_path / "a")), "must be numbers")
-    _one_line_error(run_d4d("ingest", SMALL_URI, "--into", small_ds, "--rgb-codec", "jpeg"), "existing dataset stores")
+    one_line_error(run_d4d("ingest", "ftp://host/x.mp4", "--into", str(tmp_path / "a")), "ftp://")
+    one_line_error(run_d4d("ingest", str(tmp_path / "missing.mp4"), "--into", str(tmp_path / "a")), "missing.mp4", "no such file")
+    one_line_error(run_d4d("info", str(tmp_path / "nothing")), "does not exist")
+    one_line_error(run_d4d("ingest", "synthetic://tabletop?episodes=x", "--into", str(tmp_path / "a")), "must be numbers")
+    one_line_error(run_d4d("ingest", SMALL_URI, "--into", small_ds, "--rgb-codec", "jpeg"), "existing dataset stores")
     assert not (tmp_path / "a").exists()  # nothing is created for input that cannot be read
 
 
@@ -62,7 +53,7 @@ def test_second_writer_racing_the_first(tmp_path):
     try:
         assert holder.stdout.readline().strip() == "locked"
         proc = run_d4d("ingest", SMALL_URI, "--into", path)
-        _one_line_error(proc, "writer lock is held by pid", "holder")
+        one_line_error(proc, "writer lock is held by pid", "holder")
     finally:
         holder.kill()
         holder.wait()

@@ -6,17 +6,7 @@ import json
 
 import pytest
 
-from conftest import NO_FLOW_URI, ingested, run_d4d
-
-
-def _one_line_error(proc, *needles: str) -> str:
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr, proc.stderr
-    lines = [l for l in proc.stderr.splitlines() if l.startswith("d4d: error:")]
-    assert len(lines) == 1, proc.stderr
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
+from conftest import NO_FLOW_URI, ingested, one_line_error, run_d4d
 
 
 def test_train_then_resume(train_ds, tmp_path):
@@ -35,13 +25,13 @@ def test_train_then_resume(train_ds, tmp_path):
 
 def test_bad_input_is_one_line(train_ds, tmp_path_factory, tmp_path):
     no_flow = ingested(tmp_path_factory, "noflow", NO_FLOW_URI)
-    _one_line_error(run_d4d("train", "world-model", "--data", no_flow, "--tiny", "--steps", "2", "--out", str(tmp_path / "a")),
+    one_line_error(run_d4d("train", "world-model", "--data", no_flow, "--tiny", "--steps", "2", "--out", str(tmp_path / "a")),
                     "needs modalities the dataset lacks", "flow")
     (tmp_path / "nan.json").write_text(json.dumps({"optim": {"lr": 1e30, "warmup_steps": 1}, "model": {"blocks": 2}}))
-    _one_line_error(run_d4d("train", "world-model", "--data", train_ds, "--tiny", "--config", str(tmp_path / "nan.json"),
+    one_line_error(run_d4d("train", "world-model", "--data", train_ds, "--tiny", "--config", str(tmp_path / "nan.json"),
                             "--steps", "20", "--out", str(tmp_path / "b"), "--no-progress"), "diverged")
     ok = run_d4d("train", "policy", "--data", train_ds, "--tiny", "--steps", "2", "--out", str(tmp_path / "c"), "--no-progress")
     assert ok.returncode == 0, ok.stderr
     (tmp_path / "other.json").write_text(json.dumps({"model": {"hidden": 64}}))
-    _one_line_error(run_d4d("train", "policy", "--data", train_ds, "--tiny", "--config", str(tmp_path / "other.json"),
+    one_line_error(run_d4d("train", "policy", "--data", train_ds, "--tiny", "--config", str(tmp_path / "other.json"),
                             "--steps", "4", "--out", str(tmp_path / "c"), "--resume"), "another config", "model.hidden: 128 -> 64")
