@@ -79,19 +79,19 @@ class Annotator:
     per batch of frames in order, ``end(ctx)``.
     """
 
-    name: ClassVar[str] = ""                     # FAMILY.METHOD, e.g. "flow.dis"
-    kind: ClassVar[str] = ""                     # what it produces: flow, depth, sceneflow, pose, mask, caption
+    name: ClassVar[str] = ""  # FAMILY.METHOD, e.g. "flow.dis"
+    kind: ClassVar[str] = ""  # what it produces: flow, depth, sceneflow, pose, mask, caption
     version: ClassVar[str] = "1.0"
     description: ClassVar[str] = ""
-    frame_inputs: ClassVar[tuple[str, ...]] = ("rgb",)   # frames columns read for the target camera
-    sources: ClassVar[dict[str, Input]] = {}     # input parameters resolved by the engine
-    window: ClassVar[int] = 1                    # frames one output needs (2 = the pair t, t+1)
-    outputs: ClassVar[dict[str, dict]] = {}      # column -> codec spec
-    params: ClassVar[dict[str, Any]] = {}        # parameter defaults (their types are the parameter types)
+    frame_inputs: ClassVar[tuple[str, ...]] = ("rgb",)  # frames columns read for the target camera
+    sources: ClassVar[dict[str, Input]] = {}  # input parameters resolved by the engine
+    window: ClassVar[int] = 1  # frames one output needs (2 = the pair t, t+1)
+    outputs: ClassVar[dict[str, dict]] = {}  # column -> codec spec
+    params: ClassVar[dict[str, Any]] = {}  # parameter defaults (their types are the parameter types)
     label_params: ClassVar[tuple[str, ...]] = ()  # parameters always named in the variant label
-    batch_size: ClassVar[int] = 8                # frames per process() call
-    model_id: ClassVar[str | None] = None        # what model/algorithm produced the outputs
-    weights_param: ClassVar[str | None] = None   # parameter holding a local weights path (learned models)
+    batch_size: ClassVar[int] = 8  # frames per process() call
+    model_id: ClassVar[str | None] = None  # what model/algorithm produced the outputs
+    weights_param: ClassVar[str | None] = None  # parameter holding a local weights path (learned models)
 
     def __init__(self, **params: Any) -> None:
         defaults = {**self.params, **{k: SOURCE_AUTO for k in self.sources}}
@@ -226,7 +226,9 @@ class PairAnnotator(Annotator):
         n_have = len(next(iter(batch.values())))
         for i in range(ctx.count):
             if i + 1 < n_have:
-                res = self.process_pair({k: v[i] for k, v in batch.items()}, {k: v[i + 1] for k, v in batch.items()}, ctx.start + i)
+                res = self.process_pair(
+                    {k: v[i] for k, v in batch.items()}, {k: v[i + 1] for k, v in batch.items()}, ctx.start + i
+                )
             else:
                 res = self.last_frame({k: v[i] for k, v in batch.items()})
             for c in outs:
@@ -274,8 +276,10 @@ def param_hash(payload: dict[str, Any]) -> str:
 def sha256_path(path: str) -> str:
     """sha256 of a weights file, or of a folder's files (names and contents, sorted)."""
     h = hashlib.sha256()
-    files = [path] if os.path.isfile(path) else sorted(
-        os.path.join(d, f) for d, _, fs in os.walk(path) for f in fs if not f.startswith(".")
+    files = (
+        [path]
+        if os.path.isfile(path)
+        else sorted(os.path.join(d, f) for d, _, fs in os.walk(path) for f in fs if not f.startswith("."))
     )
     for f in files:
         if f != path:

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import Annotator, AnnotatorError, EpisodeContext, import_transformers, torch_device
+from annotators.base import Annotator, AnnotatorError, EpisodeContext, import_transformers, torch_device
 
 CAPTION_BYTES = 4096
 CAPTION_OUT = {"caption": {"codec": "raw", "dtype": "uint8", "shape": [CAPTION_BYTES], "compress": True}}
@@ -33,7 +33,9 @@ def encode_caption(record: dict[str, Any]) -> np.ndarray:
     data = json.dumps(rec, ensure_ascii=False).encode()
     while len(data) > CAPTION_BYTES:  # shorten the free text, keep the record valid JSON
         rec["text"] = rec.get("text", "")[: max(0, len(rec.get("text", "")) - (len(data) - CAPTION_BYTES) - 16)] + "…"
-        rec["structured"] = rec.get("structured") if len(json.dumps(rec.get("structured"))) < CAPTION_BYTES // 2 else None
+        rec["structured"] = (
+            rec.get("structured") if len(json.dumps(rec.get("structured"))) < CAPTION_BYTES // 2 else None
+        )
         data = json.dumps(rec, ensure_ascii=False).encode()
     buf = np.zeros(CAPTION_BYTES, np.uint8)
     buf[: len(data)] = np.frombuffer(data, np.uint8)
@@ -103,8 +105,16 @@ class VlmCaption(Annotator):
     description: ClassVar[str] = "structured segment captions from a local vision-language model"
     outputs: ClassVar[dict[str, dict]] = CAPTION_OUT
     params: ClassVar[dict[str, Any]] = {
-        "weights": "", "segment": 81, "frames": 8, "max_side": 448, "visual": "video", "prompt": DEFAULT_PROMPT,
-        "max_new_tokens": 128, "temperature": 0.0, "top_p": 1.0, "device": "auto",
+        "weights": "",
+        "segment": 81,
+        "frames": 8,
+        "max_side": 448,
+        "visual": "video",
+        "prompt": DEFAULT_PROMPT,
+        "max_new_tokens": 128,
+        "temperature": 0.0,
+        "top_p": 1.0,
+        "device": "auto",
     }
     weights_param: ClassVar[str | None] = "weights"
 
@@ -149,7 +159,9 @@ class VlmCaption(Annotator):
             self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
             model = AutoModelForImageTextToText.from_pretrained(path, local_files_only=True)
         except Exception as e:
-            raise AnnotatorError(f"caption.vlm: cannot load a vision-language model from {path}: {str(e).splitlines()[0]}") from None
+            raise AnnotatorError(
+                f"caption.vlm: cannot load a vision-language model from {path}: {str(e).splitlines()[0]}"
+            ) from None
         self.device = torch_device(self.p["device"])
         self.model = model.eval().to(self.device)
 
@@ -173,8 +185,12 @@ class VlmCaption(Annotator):
         text = self.processor.apply_chat_template(messages, add_generation_prompt=True, tokenize=False)
         if self.p["visual"] == "video":
             try:
-                inputs = self.processor(text=[text], videos=[np.stack(frames)], return_tensors="pt",
-                                        videos_kwargs={"do_sample_frames": False})
+                inputs = self.processor(
+                    text=[text],
+                    videos=[np.stack(frames)],
+                    return_tensors="pt",
+                    videos_kwargs={"do_sample_frames": False},
+                )
             except (TypeError, ValueError):
                 inputs = self.processor(text=[text], videos=[np.stack(frames)], return_tensors="pt")
         else:
@@ -186,13 +202,18 @@ class VlmCaption(Annotator):
             gen.update(temperature=self.p["temperature"], top_p=self.p["top_p"])
         with torch.inference_mode():
             out = self.model.generate(**inputs, **gen)
-        return self.processor.batch_decode(out[:, inputs["input_ids"].shape[1]:], skip_special_tokens=True)[0].strip()
+        return self.processor.batch_decode(out[:, inputs["input_ids"].shape[1] :], skip_special_tokens=True)[0].strip()
 
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
         rgb = batch["rgb"][: ctx.count]
         idx, frames = self.frames_of(rgb)
         answer = self.generate(frames)
-        rec = {"text": answer, "structured": parse_structured(answer), "segment": [ctx.start, ctx.start + ctx.count],
-               "frames": [ctx.start + i for i in idx], "source": "vlm"}
+        rec = {
+            "text": answer,
+            "structured": parse_structured(answer),
+            "segment": [ctx.start, ctx.start + ctx.count],
+            "frames": [ctx.start + i for i in idx],
+            "source": "vlm",
+        }
         buf = encode_caption(rec)
         return {"caption": np.stack([buf] * ctx.count)}

@@ -15,7 +15,15 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import Annotator, AnnotatorError, EpisodeContext, Input, SkipEpisode, import_transformers, torch_device
+from annotators.base import (
+    Annotator,
+    AnnotatorError,
+    EpisodeContext,
+    Input,
+    SkipEpisode,
+    import_transformers,
+    torch_device,
+)
 
 DEPTH_OUT = {"depth": {"codec": "depth16"}}
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -81,15 +89,29 @@ class SensorDepth(Annotator):
 # ----- stereo -------------------------------------------------------------------------------------
 
 
-def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disparities: int = 128, block_size: int = 5,
-                   uniqueness: int = 10, speckle_window: int = 100, speckle_range: int = 2,
-                   disp12_max_diff: int = 1, min_disparity: int = 0) -> np.ndarray:
+def sgbm_disparity(
+    left: np.ndarray,
+    right: np.ndarray,
+    num_disparities: int = 128,
+    block_size: int = 5,
+    uniqueness: int = 10,
+    speckle_window: int = 100,
+    speckle_range: int = 2,
+    disp12_max_diff: int = 1,
+    min_disparity: int = 0,
+) -> np.ndarray:
     """Left-image disparity (px, float32) by OpenCV semi-global block matching (3-way); NaN = no match."""
     cn = 3 if left.ndim == 3 else 1
     sgbm = cv2.StereoSGBM_create(
-        minDisparity=min_disparity, numDisparities=num_disparities, blockSize=block_size,
-        P1=8 * cn * block_size**2, P2=32 * cn * block_size**2, disp12MaxDiff=disp12_max_diff,
-        uniquenessRatio=uniqueness, speckleWindowSize=speckle_window, speckleRange=speckle_range,
+        minDisparity=min_disparity,
+        numDisparities=num_disparities,
+        blockSize=block_size,
+        P1=8 * cn * block_size**2,
+        P2=32 * cn * block_size**2,
+        disp12MaxDiff=disp12_max_diff,
+        uniquenessRatio=uniqueness,
+        speckleWindowSize=speckle_window,
+        speckleRange=speckle_range,
         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )
     raw = sgbm.compute(np.ascontiguousarray(left), np.ascontiguousarray(right))
@@ -119,14 +141,23 @@ class StereoDepth(Annotator):
     model_id: ClassVar[str] = f"opencv-sgbm-3way (OpenCV {cv2.__version__})"
     outputs: ClassVar[dict[str, dict]] = DEPTH_OUT
     params: ClassVar[dict[str, Any]] = {
-        "left": "auto", "right": "auto", "baseline": 0.0, "doffs": 0.0,
-        "num_disparities": 128, "block_size": 5, "uniqueness": 10, "speckle_window": 100, "speckle_range": 2,
+        "left": "auto",
+        "right": "auto",
+        "baseline": 0.0,
+        "doffs": 0.0,
+        "num_disparities": 128,
+        "block_size": 5,
+        "uniqueness": 10,
+        "speckle_window": 100,
+        "speckle_range": 2,
     }
     batch_size: ClassVar[int] = 8
 
     def validate(self) -> None:
         if self.p["num_disparities"] <= 0 or self.p["num_disparities"] % 16:
-            raise AnnotatorError(f"depth.stereo: num_disparities must be a positive multiple of 16, got {self.p['num_disparities']}")
+            raise AnnotatorError(
+                f"depth.stereo: num_disparities must be a positive multiple of 16, got {self.p['num_disparities']}"
+            )
         if self.p["block_size"] < 1 or self.p["block_size"] % 2 == 0:
             raise AnnotatorError(f"depth.stereo: block_size must be odd, got {self.p['block_size']}")
 
@@ -135,15 +166,27 @@ class StereoDepth(Annotator):
         meta = episode.get("meta") or "{}"
         stereo = (json.loads(meta) if isinstance(meta, str) else meta).get("stereo") or {}
         cams = list(episode["cameras"])
-        left = self.p["left"] if self.p["left"] != "auto" else stereo.get("left") or next((c for c in cams if c.endswith("left")), None)
-        right = self.p["right"] if self.p["right"] != "auto" else stereo.get("right") or next((c for c in cams if c.endswith("right")), None)
+        left = (
+            self.p["left"]
+            if self.p["left"] != "auto"
+            else stereo.get("left") or next((c for c in cams if c.endswith("left")), None)
+        )
+        right = (
+            self.p["right"]
+            if self.p["right"] != "auto"
+            else stereo.get("right") or next((c for c in cams if c.endswith("right")), None)
+        )
         baseline = self.p["baseline"] or float(stereo.get("baseline_m", 0.0))
         doffs = self.p["doffs"] or float(stereo.get("doffs_px", 0.0))
         e = episode["episode"]
         if not left or not right or left not in cams or right not in cams or left == right:
-            raise SkipEpisode(f"episode {e} has no stereo pair (cameras {cams}; set meta.stereo.left/right or --param left=,right=)")
+            raise SkipEpisode(
+                f"episode {e} has no stereo pair (cameras {cams}; set meta.stereo.left/right or --param left=,right=)"
+            )
         if baseline <= 0:
-            raise SkipEpisode(f"episode {e}: stereo baseline unknown (set meta.stereo.baseline_m or --param baseline=METRES)")
+            raise SkipEpisode(
+                f"episode {e}: stereo baseline unknown (set meta.stereo.baseline_m or --param baseline=METRES)"
+            )
         return left, right, baseline, doffs
 
     def check_dataset(self, episodes: list[dict[str, Any]]) -> None:
@@ -167,8 +210,15 @@ class StereoDepth(Annotator):
             K = batch["intrinsics"][i]
             if not np.isfinite(K).all():
                 raise SkipEpisode(f"frame {ctx.start + i} has no intrinsics for the left camera")
-            disp = sgbm_disparity(batch["rgb"][i], batch["rgb_right"][i], self.p["num_disparities"], self.p["block_size"],
-                                  self.p["uniqueness"], self.p["speckle_window"], self.p["speckle_range"])
+            disp = sgbm_disparity(
+                batch["rgb"][i],
+                batch["rgb_right"][i],
+                self.p["num_disparities"],
+                self.p["block_size"],
+                self.p["uniqueness"],
+                self.p["speckle_window"],
+                self.p["speckle_range"],
+            )
             out.append(disparity_to_depth(disp, float(K[0, 0]), baseline, doffs))
         return {"depth": np.stack(out)}
 
@@ -199,8 +249,14 @@ def robust_fit(x: np.ndarray, y: np.ndarray, shift: bool = True, iters: int = 5,
     return float(s), float(b)
 
 
-def align_to_metric(pred: np.ndarray, reference: np.ndarray | None, metric_model: bool, stride: int = 8,
-                    min_points: int = 20, max_depth: float = 20.0) -> tuple[np.ndarray, dict[str, float]]:
+def align_to_metric(
+    pred: np.ndarray,
+    reference: np.ndarray | None,
+    metric_model: bool,
+    stride: int = 8,
+    min_points: int = 20,
+    max_depth: float = 20.0,
+) -> tuple[np.ndarray, dict[str, float]]:
     """Metric depth from a monocular prediction: scale (metric models) or scale+shift in disparity (relative).
 
     `reference`: metric depth (0 = unknown) sampled every `stride` pixels as the sparse anchor.
@@ -218,7 +274,9 @@ def align_to_metric(pred: np.ndarray, reference: np.ndarray | None, metric_model
         ok = np.isfinite(ref) & (ref > 0) & np.isfinite(p)
         if ok.sum() < min_points:
             if not metric_model:
-                raise SkipEpisode(f"only {int(ok.sum())} reference depth points to align a relative model (need {min_points})")
+                raise SkipEpisode(
+                    f"only {int(ok.sum())} reference depth points to align a relative model (need {min_points})"
+                )
             depth, fit = pred, {"scale": 1.0, "shift": 0.0, "points": int(ok.sum())}
         elif metric_model:
             s, _ = robust_fit(p[ok], ref[ok], shift=False)
@@ -239,11 +297,20 @@ class MonoDepth(Annotator):
     name: ClassVar[str] = "depth.mono"
     kind: ClassVar[str] = "depth"
     version: ClassVar[str] = "1.0"
-    description: ClassVar[str] = "monocular depth (Depth Anything via transformers, local weights) with metric alignment"
+    description: ClassVar[str] = (
+        "monocular depth (Depth Anything via transformers, local weights) with metric alignment"
+    )
     outputs: ClassVar[dict[str, dict]] = DEPTH_OUT
     sources: ClassVar[dict[str, Input]] = {"reference": Input("depth", "depth", required=False)}
-    params: ClassVar[dict[str, Any]] = {"weights": "", "input_size": 518, "sparse_stride": 8, "min_points": 20,
-                                        "max_depth": 20.0, "device": "auto", "images_per_batch": 4}
+    params: ClassVar[dict[str, Any]] = {
+        "weights": "",
+        "input_size": 518,
+        "sparse_stride": 8,
+        "min_points": 20,
+        "max_depth": 20.0,
+        "device": "auto",
+        "images_per_batch": 4,
+    }
     weights_param: ClassVar[str | None] = "weights"
     batch_size: ClassVar[int] = 8
 
@@ -275,16 +342,25 @@ class MonoDepth(Annotator):
     def model_info(self) -> dict[str, Any]:
         cfg = self.config()
         arch = ",".join(cfg.get("architectures") or [cfg.get("model_type", "?")])
-        return {**super().model_info(), "model_id": f"{arch} ({cfg.get('depth_estimation_type', 'relative')})",
-                "depth_type": cfg.get("depth_estimation_type", "relative")}
+        return {
+            **super().model_info(),
+            "model_id": f"{arch} ({cfg.get('depth_estimation_type', 'relative')})",
+            "depth_type": cfg.get("depth_estimation_type", "relative"),
+        }
 
     def check_episode(self, episode: dict[str, Any], covered: dict[str, set[int]]) -> None:
         super().check_episode(episode, covered)
         ref = self.inputs.get("reference", "none")
-        has_ref = episode.get("has_depth") if ref == "frames" else (ref != "none" and episode["episode"] in covered.get(ref, set()))
+        has_ref = (
+            episode.get("has_depth")
+            if ref == "frames"
+            else (ref != "none" and episode["episode"] in covered.get(ref, set()))
+        )
         if not has_ref and not self.metric_model():
-            raise SkipEpisode(f"episode {episode['episode']}: relative-depth model and no metric reference depth "
-                              "to align to (use a metric model, or --param reference=ANNOTATION)")
+            raise SkipEpisode(
+                f"episode {episode['episode']}: relative-depth model and no metric reference depth "
+                "to align to (use a metric model, or --param reference=ANNOTATION)"
+            )
 
     def setup(self) -> None:
         import_transformers()
@@ -294,7 +370,9 @@ class MonoDepth(Annotator):
         try:
             model = AutoModelForDepthEstimation.from_pretrained(path, local_files_only=True)
         except Exception as e:
-            raise AnnotatorError(f"depth.mono: cannot load a depth model from {path}: {str(e).splitlines()[0]}") from None
+            raise AnnotatorError(
+                f"depth.mono: cannot load a depth model from {path}: {str(e).splitlines()[0]}"
+            ) from None
         self.device = torch_device(self.p["device"])
         self.model = model.eval().to(self.device)
         self.metric = self.metric_model()
@@ -324,7 +402,13 @@ class MonoDepth(Annotator):
         ref = batch.get("reference")
         out = []
         for i in range(ctx.count):
-            d, _ = align_to_metric(pred[i], None if ref is None else ref[i], self.metric, self.p["sparse_stride"],
-                                   self.p["min_points"], self.p["max_depth"])
+            d, _ = align_to_metric(
+                pred[i],
+                None if ref is None else ref[i],
+                self.metric,
+                self.p["sparse_stride"],
+                self.p["min_points"],
+                self.p["max_depth"],
+            )
             out.append(d)
         return {"depth": np.stack(out)}

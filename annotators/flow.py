@@ -14,11 +14,14 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import AnnotatorError, EpisodeContext, PairAnnotator, torch_device
+from annotators.base import AnnotatorError, EpisodeContext, PairAnnotator, torch_device
 
 FLOW_OUTPUTS = {"flow": {"codec": "flow16"}, "valid": {"codec": "png"}}
-DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-               "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
 
 
 def warp(field: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -118,13 +121,22 @@ class FarnebackFlow(_ClassicFlow):
     version: ClassVar[str] = "1.0"
     description: ClassVar[str] = "OpenCV Farneback optical flow + forward-backward validity"
     model_id: ClassVar[str] = f"opencv-farneback (OpenCV {cv2.__version__})"
-    params: ClassVar[dict[str, Any]] = {"levels": 5, "winsize": 15, "iterations": 3, "poly_n": 5, "poly_sigma": 1.2,
-                                        "fb_check": True, "fb_alpha": 0.01, "fb_beta": 0.5}
+    params: ClassVar[dict[str, Any]] = {
+        "levels": 5,
+        "winsize": 15,
+        "iterations": 3,
+        "poly_n": 5,
+        "poly_sigma": 1.2,
+        "fb_check": True,
+        "fb_alpha": 0.01,
+        "fb_beta": 0.5,
+    }
 
     def estimate(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         p = self.p
-        return cv2.calcOpticalFlowFarneback(grey(a), grey(b), None, 0.5, p["levels"], p["winsize"], p["iterations"],
-                                            p["poly_n"], p["poly_sigma"], 0)
+        return cv2.calcOpticalFlowFarneback(
+            grey(a), grey(b), None, 0.5, p["levels"], p["winsize"], p["iterations"], p["poly_n"], p["poly_sigma"], 0
+        )
 
 
 class TorchFlow(PairAnnotator):
@@ -135,8 +147,16 @@ class TorchFlow(PairAnnotator):
     version: ClassVar[str] = "1.0"
     description: ClassVar[str] = "learned RAFT optical flow from local weights (torchvision architecture)"
     outputs: ClassVar[dict[str, dict]] = FLOW_OUTPUTS
-    params: ClassVar[dict[str, Any]] = {"weights": "", "arch": "raft_small", "iters": 12, "device": "auto",
-                                        "pairs_per_batch": 4, "fb_check": True, "fb_alpha": 0.01, "fb_beta": 0.5}
+    params: ClassVar[dict[str, Any]] = {
+        "weights": "",
+        "arch": "raft_small",
+        "iters": 12,
+        "device": "auto",
+        "pairs_per_batch": 4,
+        "fb_check": True,
+        "fb_alpha": 0.01,
+        "fb_beta": 0.5,
+    }
     label_params: ClassVar[tuple[str, ...]] = ("arch",)
     weights_param: ClassVar[str | None] = "weights"
     batch_size: ClassVar[int] = 8
@@ -161,9 +181,8 @@ class TorchFlow(PairAnnotator):
         return {**super().model_info(), "model_id": f"torchvision.{self.p['arch']}"}
 
     def setup(self) -> None:
-        import torch
 
-        from .base import prepare_transformers
+        from annotators.base import prepare_transformers
 
         prepare_transformers()  # torchvision needs the same operator shim as transformers
         from torchvision.models import optical_flow
@@ -174,7 +193,9 @@ class TorchFlow(PairAnnotator):
         try:
             model.load_state_dict(state)
         except RuntimeError as e:
-            raise AnnotatorError(f"flow.torch: weights at {path} do not fit {self.p['arch']}: {str(e).splitlines()[0]}") from None
+            raise AnnotatorError(
+                f"flow.torch: weights at {path} do not fit {self.p['arch']}: {str(e).splitlines()[0]}"
+            ) from None
         self.device = torch_device(self.p["device"])
         self.model = model.eval().to(self.device)
 

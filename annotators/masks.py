@@ -11,10 +11,12 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import Annotator, EpisodeContext, Input
+from annotators.base import Annotator, EpisodeContext, Input
 
 
-def dynamic_mask(motion: np.ndarray, threshold: float | np.ndarray, open_px: int = 1, min_area: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def dynamic_mask(
+    motion: np.ndarray, threshold: float | np.ndarray, open_px: int = 1, min_area: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """(dynamic, valid) uint8 masks from an HxWx3 object-motion field (NaN = unknown); threshold per pixel or one."""
     valid = np.isfinite(motion).all(axis=-1)
     speed = np.linalg.norm(np.where(valid[..., None], motion, 0.0), axis=-1)
@@ -38,7 +40,9 @@ def mask_iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) 
     return float((p & g).sum() / union) if union else 1.0
 
 
-def motion_threshold(threshold: float, flow_noise_px: float, depth: np.ndarray | None, K: np.ndarray | None) -> float | np.ndarray:
+def motion_threshold(
+    threshold: float, flow_noise_px: float, depth: np.ndarray | None, K: np.ndarray | None
+) -> float | np.ndarray:
     """Per-pixel threshold max(threshold, flow_noise_px * Z / f): a flow error of e px moves a point at depth Z by ~e Z / f."""
     if depth is None or K is None or flow_noise_px <= 0 or not np.isfinite(K).all():
         return threshold

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
+import cv2
 import numpy as np
 
-import cv2
-
-from .base import Annotator, AnnotatorError, EpisodeContext, Input, SkipEpisode
-from .sceneflow import unproject
+from annotators.base import Annotator, AnnotatorError, EpisodeContext, Input, SkipEpisode
+from annotators.sceneflow import unproject
 
 
 def depth_cloud(depth: np.ndarray, K: np.ndarray, stride: int, min_range: float, max_range: float) -> np.ndarray:
@@ -37,13 +36,20 @@ def relative_pose_error(est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
         t_err.append(np.linalg.norm(e[:3, 3]) * 100.0)
         r_err.append(np.degrees(np.arccos(np.clip((np.trace(e[:3, :3]) - 1) / 2, -1.0, 1.0))))
     t, r = np.array(t_err), np.array(r_err)
-    return {"rpe_trans_cm": float(t.mean()), "rpe_trans_rmse_cm": float(np.sqrt((t**2).mean())),
-            "rpe_rot_deg": float(r.mean()), "rpe_rot_rmse_deg": float(np.sqrt((r**2).mean())),
-            "gt_step_cm": float(np.mean([np.linalg.norm((np.linalg.inv(gt[i]) @ gt[i + 1])[:3, 3]) for i in range(len(gt) - 1)]) * 100)}
+    return {
+        "rpe_trans_cm": float(t.mean()),
+        "rpe_trans_rmse_cm": float(np.sqrt((t**2).mean())),
+        "rpe_rot_deg": float(r.mean()),
+        "rpe_rot_rmse_deg": float(np.sqrt((r**2).mean())),
+        "gt_step_cm": float(
+            np.mean([np.linalg.norm((np.linalg.inv(gt[i]) @ gt[i + 1])[:3, 3]) for i in range(len(gt) - 1)]) * 100
+        ),
+    }
 
 
-def visual_motion(grey0: np.ndarray, depth0: np.ndarray, grey1: np.ndarray, K: np.ndarray,
-                  features: int = 3000, min_inliers: int = 30) -> np.ndarray | None:
+def visual_motion(
+    grey0: np.ndarray, depth0: np.ndarray, grey1: np.ndarray, K: np.ndarray, features: int = 3000, min_inliers: int = 30
+) -> np.ndarray | None:
     """Relative pose (camera 1 to camera 0) from ORB matches and PnP on frame 0's depth; None if unsure.
 
     KISS-ICP matches points within about one voxel of their prediction, so a fast camera
@@ -75,14 +81,17 @@ def _pnp(matches, k0, k1, depth0: np.ndarray, K: np.ndarray, min_inliers: int) -
         return None
     p0 = np.array([k0[m.queryIdx].pt for m in matches], np.float64)
     p1 = np.array([k1[m.trainIdx].pt for m in matches], np.float64)
-    z = depth0[np.clip(np.rint(p0[:, 1]).astype(int), 0, depth0.shape[0] - 1),
-               np.clip(np.rint(p0[:, 0]).astype(int), 0, depth0.shape[1] - 1)].astype(np.float64)
+    z = depth0[
+        np.clip(np.rint(p0[:, 1]).astype(int), 0, depth0.shape[0] - 1),
+        np.clip(np.rint(p0[:, 0]).astype(int), 0, depth0.shape[1] - 1),
+    ].astype(np.float64)
     ok = np.isfinite(z) & (z > 0)
     if ok.sum() < min_inliers:
         return None
     X0 = unproject(z[ok][:, None], K, p0[ok, :1], p0[ok, 1:]).reshape(-1, 3)
-    found, rvec, tvec, inliers = cv2.solvePnPRansac(X0, p1[ok], np.asarray(K, np.float64), None,
-                                                    reprojectionError=3.0, iterationsCount=500)
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(
+        X0, p1[ok], np.asarray(K, np.float64), None, reprojectionError=3.0, iterationsCount=500
+    )
     if not found or inliers is None or len(inliers) < min_inliers:
         return None
     T = np.eye(4)
@@ -102,13 +111,19 @@ class KissIcpPose(Annotator):
     sources: ClassVar[dict[str, Input]] = {"depth": Input("depth", "depth")}
     outputs: ClassVar[dict[str, dict]] = {
         "pose": {"codec": "raw", "dtype": "float64"},  # 4x4 camera-to-world
-        "ok": {"codec": "raw", "dtype": "uint8"},      # quality flag: 1 = registered with enough points, plausible step
+        "ok": {"codec": "raw", "dtype": "uint8"},  # quality flag: 1 = registered with enough points, plausible step
         "points": {"codec": "raw", "dtype": "int32"},  # points used for registration
     }
     params: ClassVar[dict[str, Any]] = {
         # depth-camera scale (KISS-ICP's LiDAR defaults: 1 m voxels, 2 m threshold, 0.1 m minimum motion)
-        "voxel_size": 0.02, "min_range": 0.15, "max_range": 4.0, "stride": 2,
-        "initial_threshold": 0.02, "min_motion": 0.001, "min_points": 200, "max_step": 1.0,
+        "voxel_size": 0.02,
+        "min_range": 0.15,
+        "max_range": 4.0,
+        "stride": 2,
+        "initial_threshold": 0.02,
+        "min_motion": 0.001,
+        "min_points": 200,
+        "max_step": 1.0,
         "init": "visual",  # first guess per frame: visual (ORB + PnP, falls back to velocity) or velocity
     }
     batch_size: ClassVar[int] = 16

@@ -14,14 +14,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .base import Input, PairAnnotator, SkipEpisode
+from annotators.base import Input, PairAnnotator, SkipEpisode
 
 # float16: ~0.01 mm rounding on centimetre motions, half the bytes and half the zlib time of float32
 RAW_F16 = {"codec": "raw", "dtype": "float16", "compress": True}
 
 
 def pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """u (column) and v (row) coordinates of every pixel centre, float64."""
+    """U (column) and v (row) coordinates of every pixel centre, float64."""
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     return u, v
 
@@ -67,8 +67,14 @@ def sample_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray, edge_tol: floa
     return out
 
 
-def scene_flow(depth_t: np.ndarray, depth_t1: np.ndarray, flow: np.ndarray, K_t: np.ndarray, K_t1: np.ndarray,
-               edge_tol: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def scene_flow(
+    depth_t: np.ndarray,
+    depth_t1: np.ndarray,
+    flow: np.ndarray,
+    K_t: np.ndarray,
+    K_t1: np.ndarray,
+    edge_tol: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
     """(sceneflow, P_t+1) as HxWx3 float64: NaN unless both depths and the flow are valid."""
     h, w = depth_t.shape
     u, v = pixel_grid(h, w)
@@ -97,7 +103,7 @@ def epe3d(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
         "epe3d_m": float(err.mean()),
         "median_m": float(np.median(err)),
         "acc3ds": float(np.mean((err < 0.05) | (rel < 0.05))),  # strict (FlowNet3D / HPLFlowNet convention)
-        "acc3dr": float(np.mean((err < 0.1) | (rel < 0.1))),    # relaxed
+        "acc3dr": float(np.mean((err < 0.1) | (rel < 0.1))),  # relaxed
         "coverage": float(ok.sum() / max(ok_gt.sum(), 1)),
     }
 

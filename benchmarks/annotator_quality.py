@@ -33,8 +33,8 @@ from annotators.flow import DIS_PRESETS, DisFlow, FarnebackFlow, aepe
 from annotators.masks import mask_iou
 from annotators.pose import relative_pose_error
 from annotators.sceneflow import epe3d
-from datasets4d.annotate import annotate
-from datasets4d.sources.base import EpisodeData, FrameData
+from datasets4d.engine.annotate import annotate
+from datasets4d.format.records import EpisodeData, FrameData
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 AEPE_TARGET = 0.25
@@ -72,13 +72,21 @@ def bench_flow() -> dict:
         ann = DisFlow(preset=preset)
         fw, ms = timed(lambda: ann.estimate(a, b))
         out = ann.flow_pair(a, b)
-        rows[f"flow.dis preset={preset}"] = {"aepe_px": aepe(fw, gt)[0], "aepe_valid_px": aepe(out["flow"], gt)[0],
-                                             "valid_fraction": float(out["valid"].mean()), "ms_per_pair": ms}
+        rows[f"flow.dis preset={preset}"] = {
+            "aepe_px": aepe(fw, gt)[0],
+            "aepe_valid_px": aepe(out["flow"], gt)[0],
+            "valid_fraction": float(out["valid"].mean()),
+            "ms_per_pair": ms,
+        }
     ann = FarnebackFlow()
     fw, ms = timed(lambda: ann.estimate(a, b), 1)
     out = ann.flow_pair(a, b)
-    rows["flow.farneback"] = {"aepe_px": aepe(fw, gt)[0], "aepe_valid_px": aepe(out["flow"], gt)[0],
-                              "valid_fraction": float(out["valid"].mean()), "ms_per_pair": ms}
+    rows["flow.farneback"] = {
+        "aepe_px": aepe(fw, gt)[0],
+        "aepe_valid_px": aepe(out["flow"], gt)[0],
+        "valid_fraction": float(out["valid"].mean()),
+        "ms_per_pair": ms,
+    }
     by_speed = sorted(DIS_PRESETS, key=lambda p: rows[f"flow.dis preset={p}"]["ms_per_pair"])
     chosen = next((p for p in by_speed if rows[f"flow.dis preset={p}"]["aepe_px"] <= AEPE_TARGET), "medium")
     return {"rows": rows, "chosen_default": chosen, "current_default": DisFlow.params["preset"]}
@@ -89,7 +97,9 @@ def bench_flow() -> dict:
 
 def bench_stereo() -> dict:
     d = DATA / "stereo" / "middlebury2014_motorcycle"
-    left, right = (cv2.cvtColor(cv2.imread(str(d / f"motorcycle_{s}.png")), cv2.COLOR_BGR2RGB) for s in ("left", "right"))
+    left, right = (
+        cv2.cvtColor(cv2.imread(str(d / f"motorcycle_{s}.png")), cv2.COLOR_BGR2RGB) for s in ("left", "right")
+    )
     disp_gt = np.load(d / "motorcycle_disp.npz")["arr_0"]
     f, doffs, baseline = 994.978, 31.086, 0.193001
     gt = np.where(np.isfinite(disp_gt), baseline * f / (disp_gt + doffs), np.nan)
@@ -109,27 +119,51 @@ def bench_stereo() -> dict:
 
 def bench_synthetic(tmp: str, size: str, episodes: int, frames: int) -> dict:
     path = os.path.join(tmp, "synthetic")
-    d4d.ingest([f"synthetic://tabletop?episodes={episodes}&frames={frames}&seed=7&size={size}&gt=flow,sceneflow,mask"],
-               path, progress=False)
+    d4d.ingest(
+        [f"synthetic://tabletop?episodes={episodes}&frames={frames}&seed=7&size={size}&gt=flow,sceneflow,mask"],
+        path,
+        progress=False,
+    )
     exact = annotate(path, ["sceneflow"], {"flow": "flow.gt", "depth": "frames"}, progress=False)[0].name
-    reps = annotate(path, ["flow.dis", "sceneflow", "mask.dynamic", "pose.kissicp"], {"sceneflow.pose": "frames"}, progress=False)
+    reps = annotate(
+        path, ["flow.dis", "sceneflow", "mask.dynamic", "pose.kissicp"], {"sceneflow.pose": "frames"}, progress=False
+    )
     est, masks = reps[1].name, reps[2].name
     velo = annotate(path, ["pose.kissicp"], {"init": "velocity"}, progress=False)[0].name
     ds = d4d.open_dataset(path)
     acc: dict[str, list] = {k: [] for k in ("exact", "dis", "iou", "rpe", "rpe_velocity")}
     for e in ds.episode_ids():
-        cols = [f"{exact}/sceneflow", f"{est}/sceneflow", "sceneflow.gt/sceneflow", f"{masks}/dynamic", f"{masks}/valid",
-                "mask.gt/dynamic", "pose", "pose.kissicp/pose", f"{velo}/pose"]
+        cols = [
+            f"{exact}/sceneflow",
+            f"{est}/sceneflow",
+            "sceneflow.gt/sceneflow",
+            f"{masks}/dynamic",
+            f"{masks}/valid",
+            "mask.gt/dynamic",
+            "pose",
+            "pose.kissicp/pose",
+            f"{velo}/pose",
+        ]
         w = ds.read_window(e, "cam0", 0, frames, cols)
         acc["exact"].append(epe3d(w[f"{exact}/sceneflow"], w["sceneflow.gt/sceneflow"]))
         acc["dis"].append(epe3d(w[f"{est}/sceneflow"], w["sceneflow.gt/sceneflow"]))
-        acc["iou"] += [mask_iou(w[f"{masks}/dynamic"][i], w["mask.gt/dynamic"][i], w[f"{masks}/valid"][i]) for i in range(frames - 1)]
+        acc["iou"] += [
+            mask_iou(w[f"{masks}/dynamic"][i], w["mask.gt/dynamic"][i], w[f"{masks}/valid"][i])
+            for i in range(frames - 1)
+        ]
         acc["rpe"].append(relative_pose_error(w["pose.kissicp/pose"], w["pose"]))
         acc["rpe_velocity"].append(relative_pose_error(w[f"{velo}/pose"], w["pose"]))
     mean = lambda items: {k: float(np.mean([i[k] for i in items])) for k in items[0]}  # noqa: E731
-    return {"size": size, "episodes": episodes, "frames": frames, "sceneflow_exact_inputs": mean(acc["exact"]),
-            "sceneflow_dis_sensor_depth": mean(acc["dis"]), "mask_iou": float(np.mean(acc["iou"])),
-            "kissicp_visual_init": mean(acc["rpe"]), "kissicp_velocity_init": mean(acc["rpe_velocity"])}
+    return {
+        "size": size,
+        "episodes": episodes,
+        "frames": frames,
+        "sceneflow_exact_inputs": mean(acc["exact"]),
+        "sceneflow_dis_sensor_depth": mean(acc["dis"]),
+        "mask_iou": float(np.mean(acc["iou"])),
+        "kissicp_visual_init": mean(acc["rpe"]),
+        "kissicp_velocity_init": mean(acc["rpe_velocity"]),
+    }
 
 
 def bench_slambook(tmp: str) -> dict:
@@ -137,8 +171,13 @@ def bench_slambook(tmp: str) -> dict:
     for codec in ("png", "h264"):
         path = os.path.join(tmp, f"slambook-{codec}")
         # the images source reads color/, depth/ (mm) and the ground-truth pose.txt (camera-to-world)
-        d4d.ingest([str(DATA / "rgbd" / "slambook2_rgbd_5frames")], path, intrinsics="518,519,325.5,253.5",
-                   columns={"rgb": {"codec": codec}} if codec == "png" else None, progress=False)
+        d4d.ingest(
+            [str(DATA / "rgbd" / "slambook2_rgbd_5frames")],
+            path,
+            intrinsics="518,519,325.5,253.5",
+            columns={"rgb": {"codec": codec}} if codec == "png" else None,
+            progress=False,
+        )
         gt = d4d.open_dataset(path).read_window(0, "cam0", 0, 5, ["pose"])["pose"]
         for init in ("visual", "velocity"):
             name = annotate(path, ["pose.kissicp"], {"init": init}, progress=False)[0].name
@@ -176,7 +215,12 @@ def bench_throughput(tmp: str, frames: int) -> dict:
         ("pose.kissicp", path, ["pose.kissicp"], {}),
         ("mask.dynamic (from the scene flow above)", path, ["mask.dynamic"], {}),
         ("caption.meta", path, ["caption.meta"], {}),
-        ("caption.vlm (tiny Qwen3-VL, 8 frames per segment)", path, ["caption.vlm"], {"weights": vlm, "max_new_tokens": 16}),
+        (
+            "caption.vlm (tiny Qwen3-VL, 8 frames per segment)",
+            path,
+            ["caption.vlm"],
+            {"weights": vlm, "max_new_tokens": 16},
+        ),
     ]
     out = {}
     for label, ds_path, names, params in runs:
@@ -193,12 +237,27 @@ def _stereo_dataset(src: str, dst: str) -> None:
     ds = d4d.open_dataset(src)
     n = ds.episode_info(0).num_frames
     win = ds.read_window(0, "cam0", 0, n, ["rgb", "intrinsics"])
-    frames = [FrameData(timestamp=i / 10, rgb={"left": win["rgb"][i], "right": np.roll(win["rgb"][i], -8, axis=1)},
-                        intrinsics={"left": win["intrinsics"][i], "right": win["intrinsics"][i]}) for i in range(n)]
+    frames = [
+        FrameData(
+            timestamp=i / 10,
+            rgb={"left": win["rgb"][i], "right": np.roll(win["rgb"][i], -8, axis=1)},
+            intrinsics={"left": win["intrinsics"][i], "right": win["intrinsics"][i]},
+        )
+        for i in range(n)
+    ]
     out = d4d.create_dataset(dst)
     with out.writer() as w:
-        w.add(EpisodeData(name="stereo", cameras=["left", "right"], frames=frames, fps=10, source="bench", source_uri=src,
-                          meta={"stereo": {"left": "left", "right": "right", "baseline_m": 0.06}}))
+        w.add(
+            EpisodeData(
+                name="stereo",
+                cameras=["left", "right"],
+                frames=frames,
+                fps=10,
+                source="bench",
+                source_uri=src,
+                meta={"stereo": {"left": "left", "right": "right", "baseline_m": 0.06}},
+            )
+        )
 
 
 # ----- report ---------------------------------------------------------------------------------------
@@ -208,37 +267,59 @@ def report(res: dict) -> str:
     lines = ["| measurement | data | result |", "|---|---|---|"]
     f = res["flow"]
     for k, v in f["rows"].items():
-        lines.append(f"| {k} | RubberWhale 10->11 | AEPE {v['aepe_px']:.3f} px (fb-valid pixels {v['aepe_valid_px']:.3f} px, "
-                     f"{100 * v['valid_fraction']:.1f} % valid), {v['ms_per_pair']:.0f} ms/pair |")
-    lines.append(f"| flow.dis default | RubberWhale | fastest preset with AEPE <= {AEPE_TARGET}: **{f['chosen_default']}** "
-                 f"(configured: {f['current_default']}) |")
+        lines.append(
+            f"| {k} | RubberWhale 10->11 | AEPE {v['aepe_px']:.3f} px (fb-valid pixels {v['aepe_valid_px']:.3f} px, "
+            f"{100 * v['valid_fraction']:.1f} % valid), {v['ms_per_pair']:.0f} ms/pair |"
+        )
+    lines.append(
+        f"| flow.dis default | RubberWhale | fastest preset with AEPE <= {AEPE_TARGET}: **{f['chosen_default']}** "
+        f"(configured: {f['current_default']}) |"
+    )
     for k, v in res["stereo"].items():
-        lines.append(f"| {k} | Motorcycle 741x500 | AbsRel {v['absrel']:.4f}, delta1 {v['delta1']:.4f}, coverage "
-                     f"{100 * v['coverage']:.1f} %, bad-2px {100 * v['bad2px']:.1f} %, {v['ms']:.0f} ms |")
+        lines.append(
+            f"| {k} | Motorcycle 741x500 | AbsRel {v['absrel']:.4f}, delta1 {v['delta1']:.4f}, coverage "
+            f"{100 * v['coverage']:.1f} %, bad-2px {100 * v['bad2px']:.1f} %, {v['ms']:.0f} ms |"
+        )
     s = res["synthetic"]
     data = f"synthetic {s['episodes']}x{s['frames']} frames {s['size']}"
-    for k, label in (("sceneflow_exact_inputs", "sceneflow, exact depth + exact flow"),
-                     ("sceneflow_dis_sensor_depth", "sceneflow, DIS flow + sensor depth")):
+    for k, label in (
+        ("sceneflow_exact_inputs", "sceneflow, exact depth + exact flow"),
+        ("sceneflow_dis_sensor_depth", "sceneflow, DIS flow + sensor depth"),
+    ):
         v = s[k]
-        lines.append(f"| {label} | {data} | EPE3D {1000 * v['epe3d_m']:.2f} mm (median {1000 * v['median_m']:.2f}), "
-                     f"Acc3DS {v['acc3ds']:.3f}, coverage {100 * v['coverage']:.1f} % |")
+        lines.append(
+            f"| {label} | {data} | EPE3D {1000 * v['epe3d_m']:.2f} mm (median {1000 * v['median_m']:.2f}), "
+            f"Acc3DS {v['acc3ds']:.3f}, coverage {100 * v['coverage']:.1f} % |"
+        )
     lines.append(f"| mask.dynamic (DIS-based scene flow) | {data} | IoU vs exact masks {s['mask_iou']:.3f} |")
-    for k, label in (("kissicp_visual_init", "pose.kissicp (visual first guess)"), ("kissicp_velocity_init", "pose.kissicp (init=velocity)")):
+    for k, label in (
+        ("kissicp_visual_init", "pose.kissicp (visual first guess)"),
+        ("kissicp_velocity_init", "pose.kissicp (init=velocity)"),
+    ):
         v = s[k]
-        lines.append(f"| {label} | {data} | RPE {v['rpe_trans_cm']:.2f} cm / {v['rpe_rot_deg']:.3f} deg "
-                     f"(GT step {v['gt_step_cm']:.2f} cm) |")
+        lines.append(
+            f"| {label} | {data} | RPE {v['rpe_trans_cm']:.2f} cm / {v['rpe_rot_deg']:.3f} deg "
+            f"(GT step {v['gt_step_cm']:.2f} cm) |"
+        )
     for k, v in res["slambook"].items():
-        lines.append(f"| pose.kissicp {k} | slambook2 5 RGB-D frames | RPE {v['rpe_trans_cm']:.2f} cm / {v['rpe_rot_deg']:.2f} deg "
-                     f"(GT step {v['gt_step_cm']:.1f} cm) |")
+        lines.append(
+            f"| pose.kissicp {k} | slambook2 5 RGB-D frames | RPE {v['rpe_trans_cm']:.2f} cm / {v['rpe_rot_deg']:.2f} deg "
+            f"(GT step {v['gt_step_cm']:.1f} cm) |"
+        )
     if "throughput" in res:
         lines += ["", "| annotator (640x480, 1 worker, engine end to end) | frames/s |", "|---|---|"]
         for k, v in res["throughput"].items():
-            lines.append(f"| {k} | {v['frames_per_s']:.2f} |" if "frames_per_s" in v else f"| {k} | error: {v['error']} |")
+            lines.append(
+                f"| {k} | {v['frames_per_s']:.2f} |" if "frames_per_s" in v else f"| {k} | error: {v['error']} |"
+            )
         fps = res["throughput"]
         base = fps.get("flow.dis", {}).get("frames_per_s")
         if base:
-            ratios = ", ".join(f"{k.split(' preset=')[-1]} {v['frames_per_s'] / base:.2f}x"
-                               for k, v in fps.items() if k.startswith("flow.dis preset=") and "frames_per_s" in v)
+            ratios = ", ".join(
+                f"{k.split(' preset=')[-1]} {v['frames_per_s'] / base:.2f}x"
+                for k, v in fps.items()
+                if k.startswith("flow.dis preset=") and "frames_per_s" in v
+            )
             lines.append(f"\nDIS presets relative to the default (medium): {ratios}")
     return "\n".join(lines)
 
@@ -255,8 +336,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     res: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        steps = [("flow", bench_flow), ("stereo", bench_stereo),
-                 ("synthetic", lambda: bench_synthetic(tmp, args.synthetic_size, 2, 12)), ("slambook", lambda: bench_slambook(tmp))]
+        steps = [
+            ("flow", bench_flow),
+            ("stereo", bench_stereo),
+            ("synthetic", lambda: bench_synthetic(tmp, args.synthetic_size, 2, 12)),
+            ("slambook", lambda: bench_slambook(tmp)),
+        ]
         if not args.skip_throughput:
             steps.append(("throughput", lambda: bench_throughput(tmp, args.frames)))
         for key, fn in steps:

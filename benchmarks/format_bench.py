@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import datasets4d as d4d
-from datasets4d.sources.base import EpisodeData, FrameData
+from datasets4d.format.records import EpisodeData, FrameData
 
 VIDEO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "video" / "sam2_bedroom" / "bedroom.mp4"
 WINDOW = 16
@@ -72,8 +72,16 @@ def bench_d4d(root: Path, eps, windows, spec: dict) -> dict:
     t0 = time.perf_counter()
     with ds.writer() as w:
         for i, frames in enumerate(eps):
-            w.add(EpisodeData(name=f"ep{i}", cameras=["cam0"], fps=30.0, source="bench", source_uri=str(VIDEO),
-                              frames=(FrameData(timestamp=t / 30, rgb={"cam0": f}) for t, f in enumerate(frames))))
+            w.add(
+                EpisodeData(
+                    name=f"ep{i}",
+                    cameras=["cam0"],
+                    fps=30.0,
+                    source="bench",
+                    source_uri=str(VIDEO),
+                    frames=(FrameData(timestamp=t / 30, rgb={"cam0": f}) for t, f in enumerate(frames)),
+                )
+            )
     write_s = time.perf_counter() - t0
     ds = d4d.open_dataset(str(path))
     ds.read_window(0, "cam0", 0, WINDOW, ["rgb"])  # warm up: open tables
@@ -147,15 +155,28 @@ def main() -> int:
         results["parquet jpeg q90"] = bench_parquet(root, eps, windows, ".jpg", [cv2.IMWRITE_JPEG_QUALITY, 90])
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    print(f"{nframes} real frames 640x480 in {len(eps)} episodes, {len(windows)} random {WINDOW}-frame windows, 1 core\n")
-    print(f"{'layout':<18}{'write f/s':>10}{'KB/frame':>10}{'ms/window':>11}{'vs png folder':>15}{'vs parquet png':>16}")
+    print(
+        f"{nframes} real frames 640x480 in {len(eps)} episodes, {len(windows)} random {WINDOW}-frame windows, 1 core\n"
+    )
+    print(
+        f"{'layout':<18}{'write f/s':>10}{'KB/frame':>10}{'ms/window':>11}{'vs png folder':>15}{'vs parquet png':>16}"
+    )
     png_ms = results["png folder"]["read_s"] / len(windows) * 1e3
     pq_ms = results["parquet png"]["read_s"] / len(windows) * 1e3
     for name, r in results.items():
         ms = r["read_s"] / len(windows) * 1e3
-        r.update({"write_fps": nframes / r["write_s"], "kb_per_frame": r["bytes"] / nframes / 1e3, "ms_per_window": ms,
-                  "speedup_vs_png_folder": png_ms / ms, "speedup_vs_parquet_png": pq_ms / ms})
-        print(f"{name:<18}{r['write_fps']:>10.0f}{r['kb_per_frame']:>10.1f}{ms:>11.2f}{png_ms / ms:>14.1f}x{pq_ms / ms:>15.1f}x")
+        r.update(
+            {
+                "write_fps": nframes / r["write_s"],
+                "kb_per_frame": r["bytes"] / nframes / 1e3,
+                "ms_per_window": ms,
+                "speedup_vs_png_folder": png_ms / ms,
+                "speedup_vs_parquet_png": pq_ms / ms,
+            }
+        )
+        print(
+            f"{name:<18}{r['write_fps']:>10.0f}{r['kb_per_frame']:>10.1f}{ms:>11.2f}{png_ms / ms:>14.1f}x{pq_ms / ms:>15.1f}x"
+        )
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=1))
     return 0

@@ -44,7 +44,7 @@ import numpy as np
 
 import datasets4d as d4d
 from datasets4d.codecs import from_spec
-from datasets4d.sources.video import file_sha256
+from datasets4d.sources.video.source import file_sha256
 
 VIDEO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "video" / "sam2_bedroom" / "bedroom.mp4"
 SIZES = {"480p": (854, 480), "720p": (1280, 720)}
@@ -53,7 +53,9 @@ JPEG = {"rgb": {"codec": "jpeg", "quality": 90}}
 
 def source_frames(size: tuple[int, int], loops: int) -> list[np.ndarray]:
     with av.open(str(VIDEO)) as c:
-        frames = [cv2.resize(f.to_ndarray(format="rgb24"), size, interpolation=cv2.INTER_AREA) for f in c.decode(video=0)]
+        frames = [
+            cv2.resize(f.to_ndarray(format="rgb24"), size, interpolation=cv2.INTER_AREA) for f in c.decode(video=0)
+        ]
     out = []
     for i in range(loops):
         out += frames if i % 2 == 0 else frames[::-1]
@@ -74,28 +76,40 @@ def write_mp4(path: Path, frames: list[np.ndarray]) -> None:
 def write_jpegs(folder: Path, frames: list[np.ndarray]) -> None:
     folder.mkdir()
     for i, f in enumerate(frames):
-        cv2.imwrite(str(folder / f"frame_{i + 1:010d}.jpg"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        cv2.imwrite(
+            str(folder / f"frame_{i + 1:010d}.jpg"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95]
+        )
 
 
 def write_lerobot(root: Path, frames: list[np.ndarray], episodes: int = 4) -> None:
-    from datasets4d.lerobot_compat import import_lerobot_dataset
+    from datasets4d.util.compat import import_lerobot_dataset
 
     LeRobotDataset = import_lerobot_dataset()
     h, w = frames[0].shape[:2]
-    feats = {"observation.images.front": {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]},
-             "observation.state": {"dtype": "float32", "shape": (6,), "names": None},
-             "action": {"dtype": "float32", "shape": (6,), "names": None}}
+    feats = {
+        "observation.images.front": {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (6,), "names": None},
+        "action": {"dtype": "float32", "shape": (6,), "names": None},
+    }
     ds = LeRobotDataset.create("bench/ingest", fps=30, root=root, features=feats, use_videos=True, robot_type="bench")
     rng = np.random.default_rng(0)
     for chunk in np.array_split(np.arange(len(frames)), episodes):
         for i in chunk:
-            ds.add_frame({"observation.images.front": frames[i], "observation.state": rng.normal(size=6).astype(np.float32),
-                          "action": rng.normal(size=6).astype(np.float32), "task": "bench"})
+            ds.add_frame(
+                {
+                    "observation.images.front": frames[i],
+                    "observation.state": rng.normal(size=6).astype(np.float32),
+                    "action": rng.normal(size=6).astype(np.float32),
+                    "task": "bench",
+                }
+            )
         ds.save_episode()
     ds.finalize()
 
 
-def write_ros2_bag(path: Path, storage: str, frames: list[np.ndarray], fps: float = 30.0, compressed: bool = False) -> None:
+def write_ros2_bag(
+    path: Path, storage: str, frames: list[np.ndarray], fps: float = 30.0, compressed: bool = False
+) -> None:
     """A ROS 2 bag folder ("sqlite3" or "mcap" storage): /camera/image_raw rgb8 + /camera/camera_info per frame.
 
     compressed: /camera/image_raw/compressed CompressedImage JPEG q95 instead (what camera drivers usually record).
@@ -103,7 +117,7 @@ def write_ros2_bag(path: Path, storage: str, frames: list[np.ndarray], fps: floa
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from datasets4d.sources.ros_messages import MessageBuilder
+    from datasets4d.sources.ros.messages import MessageBuilder
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     mb = MessageBuilder(ts)
@@ -121,7 +135,9 @@ def write_ros2_bag(path: Path, storage: str, frames: list[np.ndarray], fps: floa
             t = t0 + i * period
             wr.write(info, t, mb.serialize(mb.camera_info(K, w, h, t, "camera_optical_frame")))
             if compressed:
-                jpeg = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+                jpeg = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[
+                    1
+                ].tobytes()
                 msg = mb.compressed_image("jpeg", jpeg, t, "camera_optical_frame")
             else:
                 msg = mb.image(f, "rgb8", t, "camera_optical_frame")
@@ -133,7 +149,7 @@ def bag_decode(path: Path) -> int:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    from datasets4d.sources.ros_messages import decode_compressed_image, decode_raw_image
+    from datasets4d.sources.ros.messages import decode_compressed_image, decode_raw_image
 
     n = 0
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as r:
@@ -219,7 +235,9 @@ def main() -> int:
     ap.add_argument("--sizes", default="480p,720p")
     ap.add_argument("--kinds", default="video,images,lerobot,rosbag,mcap,rosbag-jpeg")
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--no-prefetch", action="store_true", help="also time the video source decoding on the caller's thread")
+    ap.add_argument(
+        "--no-prefetch", action="store_true", help="also time the video source decoding on the caller's thread"
+    )
     args = ap.parse_args()
     if not VIDEO.exists():
         print(f"missing {VIDEO}", file=sys.stderr)
@@ -270,23 +288,69 @@ def main() -> int:
             enc = t["jpeg"]
             if "video" in kinds:
                 note = f"sha256 of the {mp4.stat().st_size >> 20} MB file: {t['video/sha'].cpu_ms * n:.0f} ms"
-                rows.append(("video (H.264 mp4)", size_name, t["video/yuv"], t["video/rgb"], t["video/ingest"], enc, note))
+                rows.append(
+                    ("video (H.264 mp4)", size_name, t["video/yuv"], t["video/rgb"], t["video/ingest"], enc, note)
+                )
                 if args.no_prefetch:
-                    rows.append(("video, no prefetch", size_name, t["video/yuv"], t["video/rgb"], t["video/ingest0"], enc, "decoded on the writer's thread"))
+                    rows.append(
+                        (
+                            "video, no prefetch",
+                            size_name,
+                            t["video/yuv"],
+                            t["video/rgb"],
+                            t["video/ingest0"],
+                            enc,
+                            "decoded on the writer's thread",
+                        )
+                    )
             if "images" in kinds:
-                rows.append(("images (JPEG folder)", size_name, None, t["images/rgb"], t["images/ingest"], enc, "limit: cv2.imread on 1 thread; the source reads on 2"))
+                rows.append(
+                    (
+                        "images (JPEG folder)",
+                        size_name,
+                        None,
+                        t["images/rgb"],
+                        t["images/ingest"],
+                        enc,
+                        "limit: cv2.imread on 1 thread; the source reads on 2",
+                    )
+                )
             if "lerobot/ingest" in t:
-                rows.append(("lerobot v3.0 (AV1)", size_name, t["lerobot/yuv"], t["lerobot/rgb"], t["lerobot/ingest"], enc, "+ 6-D state/action, 4 episodes"))
-            for k, label, what in (("rosbag", "ROS 2 bag (sqlite3)", "rgb8 Image"), ("mcap", "ROS 2 bag (mcap)", "rgb8 Image"),
-                                   ("rosbag-jpeg", "ROS 2 bag, JPEG", "CompressedImage q95")):
+                rows.append(
+                    (
+                        "lerobot v3.0 (AV1)",
+                        size_name,
+                        t["lerobot/yuv"],
+                        t["lerobot/rgb"],
+                        t["lerobot/ingest"],
+                        enc,
+                        "+ 6-D state/action, 4 episodes",
+                    )
+                )
+            for k, label, what in (
+                ("rosbag", "ROS 2 bag (sqlite3)", "rgb8 Image"),
+                ("mcap", "ROS 2 bag (mcap)", "rgb8 Image"),
+                ("rosbag-jpeg", "ROS 2 bag, JPEG", "CompressedImage q95"),
+            ):
                 if k in bags:
                     mb_size = sum(f.stat().st_size for f in bags[k].rglob("*") if f.is_file()) >> 20
-                    rows.append((label, size_name, None, t[f"{k}/rgb"], t[f"{k}/ingest"], enc,
-                                 f"{what} + CameraInfo, {mb_size} MB; limit: AnyReader, 1 thread"))
+                    rows.append(
+                        (
+                            label,
+                            size_name,
+                            None,
+                            t[f"{k}/rgb"],
+                            t[f"{k}/ingest"],
+                            enc,
+                            f"{what} + CameraInfo, {mb_size} MB; limit: AnyReader, 1 thread",
+                        )
+                    )
             shutil.rmtree(work)  # raw bags are large
             print(f"  {size_name}: {n} frames per input done", file=sys.stderr)
-    print(f"\n{os.cpu_count()} cores, load average {load:.1f} -> {os.getloadavg()[0]:.1f}; fps = best of {args.rounds} interleaved rounds, "
-          "CPU = median ms of CPU (all threads) per frame")
+    print(
+        f"\n{os.cpu_count()} cores, load average {load:.1f} -> {os.getloadavg()[0]:.1f}; fps = best of {args.rounds} interleaved rounds, "
+        "CPU = median ms of CPU (all threads) per frame"
+    )
     print_table(rows)
     return 0
 
@@ -296,9 +360,19 @@ def print_table(rows: list) -> None:
     print(fmt.format("source", "size", "decode", "decode+RGB", "ingest", "ingest/", "ingest/", "JPEG encode", "note"))
     print(fmt.format("", "", "fps", "fps (CPU ms)", "fps (CPU ms)", "dec+RGB", "decode", "fps (CPU ms)", ""))
     for kind, size, yuv, rgb, ing, enc, note in rows:
-        print(fmt.format(kind, size, f"{yuv.fps:.0f}" if yuv else "-", f"{rgb.fps:.0f} ({rgb.cpu_ms:.1f})",
-                         f"{ing.fps:.0f} ({ing.cpu_ms:.1f})", f"{ing.fps / rgb.fps:.0%}", f"{ing.fps / yuv.fps:.0%}" if yuv else "-",
-                         f"{enc.fps:.0f} ({enc.cpu_ms:.1f})", note))
+        print(
+            fmt.format(
+                kind,
+                size,
+                f"{yuv.fps:.0f}" if yuv else "-",
+                f"{rgb.fps:.0f} ({rgb.cpu_ms:.1f})",
+                f"{ing.fps:.0f} ({ing.cpu_ms:.1f})",
+                f"{ing.fps / rgb.fps:.0%}",
+                f"{ing.fps / yuv.fps:.0%}" if yuv else "-",
+                f"{enc.fps:.0f} ({enc.cpu_ms:.1f})",
+                note,
+            )
+        )
 
 
 if __name__ == "__main__":

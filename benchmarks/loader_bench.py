@@ -47,13 +47,17 @@ CAM = "observation.images.cam"
 
 # ----- data ------------------------------------------------------------------------------------
 
+
 def load_frames() -> list[np.ndarray]:
     """bedroom.mp4 decoded once, every frame resized to 640x480 (the same pixels for every layout)."""
     import av
     import cv2
 
     with av.open(str(VIDEO)) as c:
-        return [cv2.resize(f.to_ndarray(format="rgb24"), (640, 480), interpolation=cv2.INTER_AREA) for f in c.decode(video=0)]
+        return [
+            cv2.resize(f.to_ndarray(format="rgb24"), (640, 480), interpolation=cv2.INTER_AREA)
+            for f in c.decode(video=0)
+        ]
 
 
 def episode_frames(frames: list[np.ndarray], e: int) -> list[np.ndarray]:
@@ -66,7 +70,7 @@ def dir_bytes(path: Path) -> int:
 
 def write_d4d(root: Path, frames, name: str) -> Path:
     import datasets4d as d4d
-    from datasets4d.sources.base import EpisodeData, FrameData
+    from datasets4d.format.records import EpisodeData, FrameData
 
     path = root / f"d4d_{name}"
     if (path / "dataset.json").exists():
@@ -75,20 +79,31 @@ def write_d4d(root: Path, frames, name: str) -> Path:
     with ds.writer() as w:
         for e in range(EPISODES):
             fr = episode_frames(frames, e)
-            w.add(EpisodeData(name=f"ep{e}", cameras=["cam0"], fps=FPS, source="bench", source_uri=str(VIDEO), task="bedroom",
-                              frames=(FrameData(timestamp=t / FPS, rgb={"cam0": f}) for t, f in enumerate(fr))))
+            w.add(
+                EpisodeData(
+                    name=f"ep{e}",
+                    cameras=["cam0"],
+                    fps=FPS,
+                    source="bench",
+                    source_uri=str(VIDEO),
+                    task="bedroom",
+                    frames=(FrameData(timestamp=t / FPS, rgb={"cam0": f}) for t, f in enumerate(fr)),
+                )
+            )
     return path
 
 
 def write_lerobot(root: Path, frames, videos: bool) -> Path:
-    from datasets4d.lerobot_compat import import_lerobot_dataset
+    from datasets4d.util.compat import import_lerobot_dataset
 
     LeRobotDataset = import_lerobot_dataset()
     path = root / ("lerobot_av1" if videos else "lerobot_images")
     if (path / "meta" / "info.json").exists():
         return path
     shutil.rmtree(path, ignore_errors=True)
-    features = {CAM: {"dtype": "video" if videos else "image", "shape": (480, 640, 3), "names": ["height", "width", "channels"]}}
+    features = {
+        CAM: {"dtype": "video" if videos else "image", "shape": (480, 640, 3), "names": ["height", "width", "channels"]}
+    }
     ds = LeRobotDataset.create(repo_id=f"bench/{path.name}", fps=FPS, features=features, root=path, use_videos=videos)
     for e in range(EPISODES):
         for f in episode_frames(frames, e):
@@ -110,6 +125,7 @@ def lerobot_rgb_bytes(path: Path, videos: bool) -> int:
 
 
 # ----- measurement (each in a subprocess) ----------------------------------------------------------
+
 
 class PeakRSS:
     """Samples the summed RSS of this process and its children every 50 ms."""
@@ -168,7 +184,7 @@ def _epochs(loader):
 def run_lerobot(path: str, clips: int) -> dict:
     import torch
 
-    from datasets4d.lerobot_compat import import_lerobot_dataset
+    from datasets4d.util.compat import import_lerobot_dataset
 
     rss = PeakRSS()
     LeRobotDataset = import_lerobot_dataset()
@@ -191,7 +207,11 @@ def _decode_share(path: str, windows: list[tuple[int, int]], times) -> None:
     for e, s in windows:  # load the bytes first: only decoding is timed
         info = ds.episode_info(e)
         first = codec.segment_start(s) if video else s
-        blobs = ds.frames.take([info.row("cam0", f) for f in range(first, s + WINDOW)], columns=["rgb"]).column("rgb").to_pylist()
+        blobs = (
+            ds.frames.take([info.row("cam0", f) for f in range(first, s + WINDOW)], columns=["rgb"])
+            .column("rgb")
+            .to_pylist()
+        )
         stored.append((blobs, s - first))
     barrier.wait()
     t0 = time.perf_counter()
@@ -236,6 +256,7 @@ def measure(kind: str, path: Path, clips: int) -> dict:
 
 
 # ----- report ---------------------------------------------------------------------------------------
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -289,7 +310,9 @@ def main() -> None:
 def report(rows: list[dict]) -> None:
     ref = next((r for r in rows if r["key"] == ("lerobot", "av1 video")), None)
     head = f"{'loader':<28}{'clips/s':>9}{'x LeRobot':>10}{'RGB MB':>8}{'x LeRobot':>10}{'disk MB':>9}{'peak RSS MB':>12}{'decode limit':>13}{'% of limit':>11}"
-    print(f"\n{EPISODES} episodes x {FRAMES} frames 640x480, random {WINDOW}-frame windows, batch {BATCH}, {WORKERS} workers, {os.cpu_count()} CPUs")
+    print(
+        f"\n{EPISODES} episodes x {FRAMES} frames 640x480, random {WINDOW}-frame windows, batch {BATCH}, {WORKERS} workers, {os.cpu_count()} CPUs"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:
@@ -297,13 +320,19 @@ def report(rows: list[dict]) -> None:
         size = f"{r['rgb_bytes'] / ref['rgb_bytes']:.2f}" if ref else "-"
         lim = f"{r['decode']:.1f}" if r["decode"] else "-"
         pct = f"{100 * r['clips_s'] / r['decode']:.0f} %" if r["decode"] else "-"
-        print(f"{r['label']:<28}{r['clips_s']:>9.1f}{speed:>10}{r['rgb_bytes'] / 1e6:>8.1f}{size:>10}{r['disk_bytes'] / 1e6:>9.1f}"
-              f"{r['peak_rss'] / 2**20:>12.0f}{lim:>13}{pct:>11}")
+        print(
+            f"{r['label']:<28}{r['clips_s']:>9.1f}{speed:>10}{r['rgb_bytes'] / 1e6:>8.1f}{size:>10}{r['disk_bytes'] / 1e6:>9.1f}"
+            f"{r['peak_rss'] / 2**20:>12.0f}{lim:>13}{pct:>11}"
+        )
     if ref:
         print("\nTargets: >= 5x LeRobot's clips/s, RGB bytes <= 1.5x LeRobot's, >= 80 % of the codec's decode limit")
         for r in rows:
             if r["key"][0] == "d4d":
-                ok = r["clips_s"] >= 5 * ref["clips_s"] and r["rgb_bytes"] <= 1.5 * ref["rgb_bytes"] and r["clips_s"] >= 0.8 * r["decode"]
+                ok = (
+                    r["clips_s"] >= 5 * ref["clips_s"]
+                    and r["rgb_bytes"] <= 1.5 * ref["rgb_bytes"]
+                    and r["clips_s"] >= 0.8 * r["decode"]
+                )
                 print(f"  {r['label']:<26} {'meets all three' if ok else 'misses'}")
 
 

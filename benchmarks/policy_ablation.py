@@ -46,7 +46,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=1500, help="policy training steps per run")
     ap.add_argument("--seeds", default="0,1,2", help="training seeds (model init, data order, noise)")
-    ap.add_argument("--episodes", type=int, default=96, help="training episodes (held out: a twelfth as many, other scenes)")
+    ap.add_argument(
+        "--episodes", type=int, default=96, help="training episodes (held out: a twelfth as many, other scenes)"
+    )
     ap.add_argument("--frames", type=int, default=32)
     ap.add_argument("--backbones", default="cnn", help="comma list of cnn, world_model")
     ap.add_argument("--wm-steps", type=int, default=1000, help="world-model training steps (world_model backbone)")
@@ -66,10 +68,15 @@ def main() -> None:
     size = "size=64x48&gt=flow"
     held = max(2, args.episodes // 12)
     # ingest skips what a kept --work folder already holds (same source checksum)
-    ingest([f"synthetic://tabletop?episodes={args.episodes}&frames={args.frames}&seed=0&{size}"], train_ds, progress=False)
+    ingest(
+        [f"synthetic://tabletop?episodes={args.episodes}&frames={args.frames}&seed=0&{size}"], train_ds, progress=False
+    )
     ingest([f"synthetic://tabletop?episodes={held}&frames={args.frames}&seed=100&{size}"], held_ds, progress=False)
-    print(f"datasets: {args.episodes} training + {held} held-out episodes (other scene seeds) of {args.frames} frames "
-          f"({time.time() - t0:.0f} s) in {work}", flush=True)
+    print(
+        f"datasets: {args.episodes} training + {held} held-out episodes (other scene seeds) of {args.frames} frames "
+        f"({time.time() - t0:.0f} s) in {work}",
+        flush=True,
+    )
 
     results = []
     for backbone in backbones:
@@ -78,12 +85,25 @@ def main() -> None:
             if backbone == "world_model":
                 wm_run = work / f"wm-{'-'.join(inputs)}"
                 if not (wm_run / "model.pt").exists():
-                    wm_cfg = tiny_config("world-model", steps=args.wm_steps, log_every=50, ckpt_every=10**9,
-                                         model__branches=inputs, model__phases=[{"name": "full", "steps": None, "train": "all"}])
+                    wm_cfg = tiny_config(
+                        "world-model",
+                        steps=args.wm_steps,
+                        log_every=50,
+                        ckpt_every=10**9,
+                        model__branches=inputs,
+                        model__phases=[{"name": "full", "steps": None, "train": "all"}],
+                    )
                     train(wm_cfg, train_ds, wm_run, progress=False)
             for seed in seeds:
-                over = dict(steps=args.steps, seed=seed, log_every=50, ckpt_every=10**9, data__seed=seed,
-                            model__inputs=inputs, model__use_state=not args.no_state)
+                over = dict(
+                    steps=args.steps,
+                    seed=seed,
+                    log_every=50,
+                    ckpt_every=10**9,
+                    data__seed=seed,
+                    model__inputs=inputs,
+                    model__use_state=not args.no_state,
+                )
                 if wm_run is not None:
                     over.update(model__backbone="world_model", model__world_model=str(wm_run), data__flow_scale=4.0)
                 cfg = tiny_config("policy", **over)
@@ -91,10 +111,21 @@ def main() -> None:
                 t = time.time()
                 res = train(cfg, train_ds, run, resume=(run / "checkpoints" / "last.pt").exists(), progress=False)
                 ev = evaluate_policy(res.model, cfg, held_ds, seed=seed)
-                results.append({"backbone": backbone, "inputs": name, "seed": seed, "train_s": time.time() - t,
-                                "final_loss": float(np.mean(res.losses[-20:])) if res.losses else math.nan, **ev})
-                print(f"  {backbone:<11} {name:<15} seed {seed}: held-out action MSE {ev['action_mse']:.3e}, "
-                      f"mean of 8 samples {ev['action_mse_mean8']:.3e}, {time.time() - t:.0f} s", flush=True)
+                results.append(
+                    {
+                        "backbone": backbone,
+                        "inputs": name,
+                        "seed": seed,
+                        "train_s": time.time() - t,
+                        "final_loss": float(np.mean(res.losses[-20:])) if res.losses else math.nan,
+                        **ev,
+                    }
+                )
+                print(
+                    f"  {backbone:<11} {name:<15} seed {seed}: held-out action MSE {ev['action_mse']:.3e}, "
+                    f"mean of 8 samples {ev['action_mse_mean8']:.3e}, {time.time() - t:.0f} s",
+                    flush=True,
+                )
 
     print_table(results, args)
     if args.json:
@@ -102,8 +133,10 @@ def main() -> None:
 
 
 def print_table(results: list[dict], args: argparse.Namespace) -> None:
-    print(f"\npolicy ablation: {args.steps} steps, seeds {args.seeds}, state {'off' if args.no_state else 'on'}; "
-          "held-out action-chunk MSE, mean ± std over seeds\n")
+    print(
+        f"\npolicy ablation: {args.steps} steps, seeds {args.seeds}, state {'off' if args.no_state else 'on'}; "
+        "held-out action-chunk MSE, mean ± std over seeds\n"
+    )
     print("| backbone | inputs | MSE, 1 sample | MSE, mean of 8 | vs RGB | first action MSE | mean-action baseline |")
     print("|---|---|---|---|---|---|---|")
     for backbone in dict.fromkeys(r["backbone"] for r in results):
@@ -112,10 +145,14 @@ def print_table(results: list[dict], args: argparse.Namespace) -> None:
         for n, rs in rows.items():
             if not rs:
                 continue
-            one, avg, first = (np.array([r[k] for r in rs]) for k in ("action_mse", "action_mse_mean8", "first_action_mse"))
+            one, avg, first = (
+                np.array([r[k] for r in rs]) for k in ("action_mse", "action_mse_mean8", "first_action_mse")
+            )
             base = np.mean([r["mean_action_mse"] for r in rs])
-            print(f"| {backbone} | {n} | {one.mean():.3e} ± {one.std():.1e} | {avg.mean():.3e} ± {avg.std():.1e} | "
-                  f"{ref / avg.mean():.2f}x | {first.mean():.3e} | {base:.3e} |")
+            print(
+                f"| {backbone} | {n} | {one.mean():.3e} ± {one.std():.1e} | {avg.mean():.3e} ± {avg.std():.1e} | "
+                f"{ref / avg.mean():.2f}x | {first.mean():.3e} | {base:.3e} |"
+            )
     print("\n'vs RGB' = RGB-only MSE (mean of 8) / this one: above 1, the extra modalities help.")
 
 

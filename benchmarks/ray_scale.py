@@ -76,53 +76,105 @@ def main() -> None:
     p.add_argument("--size", default="320x240")
     p.add_argument("--repeat", type=int, default=2)
     p.add_argument("--no-ingest", action="store_true", help="only the annotation table")
-    p.add_argument("--cv-threads", type=int, help="OpenCV threads per process (default: OpenCV's, all cores); 1 shows "
-                   "the engines' own process-level scaling")
+    p.add_argument(
+        "--cv-threads",
+        type=int,
+        help="OpenCV threads per process (default: OpenCV's, all cores); 1 shows "
+        "the engines' own process-level scaling",
+    )
     args = p.parse_args()
     env = {"OPENCV_FOR_THREADS_NUM": str(args.cv_threads)} if args.cv_threads else {}
     os.environ.update(env)  # before cv2 is imported here; spawned pool workers and Ray workers get it too
     import ray
 
     import datasets4d as d4d
-    from datasets4d.annotate import annotate
-    from datasets4d.engines.ray_engine import annotate_ray
-    from datasets4d.engines.ray_ingest import ingest_ray
+    from datasets4d.engine.annotate import annotate
+    from datasets4d.engine.ray_annotate import annotate_ray
+    from datasets4d.engine.ray_ingest import ingest_ray
 
     work = Path(tempfile.mkdtemp(prefix="d4d-ray-scale-"))
     try:
-        uris = [f"synthetic://tabletop?episodes=1&frames={args.frames}&seed={s}&size={args.size}&gt=" for s in range(args.episodes)]
+        uris = [
+            f"synthetic://tabletop?episodes=1&frames={args.frames}&seed={s}&size={args.size}&gt="
+            for s in range(args.episodes)
+        ]
         base = str(work / "base")
         t0 = time.perf_counter()
         d4d.ingest(uris, base, progress=False)
-        print(f"dataset: {args.episodes} episodes x {args.frames} frames at {args.size} (made in {time.perf_counter() - t0:.1f} s)")
+        print(
+            f"dataset: {args.episodes} episodes x {args.frames} frames at {args.size} (made in {time.perf_counter() - t0:.1f} s)"
+        )
         n = args.episodes * args.frames
 
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="lance is not fork-safe")
             t0 = time.perf_counter()
-            ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING,
-                     runtime_env={"env_vars": env} if env else None)
-            print(f"ray.init(num_cpus=2): {time.perf_counter() - t0:.1f} s; OpenCV threads per process: "
-                  f"{args.cv_threads or 'default (all cores)'}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+            ray.init(
+                num_cpus=2,
+                include_dashboard=False,
+                logging_level=logging.WARNING,
+                runtime_env={"env_vars": env} if env else None,
+            )
+            print(
+                f"ray.init(num_cpus=2): {time.perf_counter() - t0:.1f} s; OpenCV threads per process: "
+                f"{args.cv_threads or 'default (all cores)'}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+            )
         cold = timed_annotation(base, work, lambda d: annotate_ray(d, ["flow.dis"], progress=False, workers=2))
         print(f"first (cold) Ray run, 2 workers, worker processes starting: {cold:.2f} s ({n / cold:.1f} frames/s)")
 
         rows = [
-            ("local, in-process", best_of(args.repeat, lambda: timed_annotation(
-                base, work, lambda d: annotate(d, ["flow.dis"], progress=False)))),
-            ("local, process pool x2", best_of(args.repeat, lambda: timed_annotation(
-                base, work, lambda d: annotate(d, ["flow.dis"], progress=False, workers=2)))),
+            (
+                "local, in-process",
+                best_of(
+                    args.repeat,
+                    lambda: timed_annotation(base, work, lambda d: annotate(d, ["flow.dis"], progress=False)),
+                ),
+            ),
+            (
+                "local, process pool x2",
+                best_of(
+                    args.repeat,
+                    lambda: timed_annotation(
+                        base, work, lambda d: annotate(d, ["flow.dis"], progress=False, workers=2)
+                    ),
+                ),
+            ),
         ]
         for w in (1, 2):
-            rows.append((f"ray, {w} worker{'s' if w > 1 else ''}", best_of(args.repeat, lambda w=w: timed_annotation(
-                base, work, lambda d: annotate_ray(d, ["flow.dis"], progress=False, workers=w)))))
+            rows.append(
+                (
+                    f"ray, {w} worker{'s' if w > 1 else ''}",
+                    best_of(
+                        args.repeat,
+                        lambda w=w: timed_annotation(
+                            base, work, lambda d: annotate_ray(d, ["flow.dis"], progress=False, workers=w)
+                        ),
+                    ),
+                )
+            )
         table("annotate flow.dis (preset medium, forward-backward check)", n, rows)
 
         if not args.no_ingest:
-            rows = [("local", best_of(args.repeat, lambda: timed_ingest(uris, work, lambda u, d: d4d.ingest(u, d, progress=False))))]
+            rows = [
+                (
+                    "local",
+                    best_of(
+                        args.repeat, lambda: timed_ingest(uris, work, lambda u, d: d4d.ingest(u, d, progress=False))
+                    ),
+                )
+            ]
             for w in (1, 2):
-                rows.append((f"ray, {w} worker{'s' if w > 1 else ''}", best_of(args.repeat, lambda w=w: timed_ingest(
-                    uris, work, lambda u, d: ingest_ray(u, d, progress=False, workers=w)))))
+                rows.append(
+                    (
+                        f"ray, {w} worker{'s' if w > 1 else ''}",
+                        best_of(
+                            args.repeat,
+                            lambda w=w: timed_ingest(
+                                uris, work, lambda u, d: ingest_ray(u, d, progress=False, workers=w)
+                            ),
+                        ),
+                    )
+                )
             table("ingest synthetic tabletop (render + H.264 encode)", n, rows)
         ray.shutdown()
     finally:

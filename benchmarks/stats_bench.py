@@ -42,13 +42,17 @@ from lance.fragment import write_fragments
 
 import datasets4d as d4d
 from datasets4d.codecs import from_spec
-from datasets4d.dataset import annotation_table_schema, now_iso
-from datasets4d.format import EPISODES_SCHEMA, FRAMES_SCHEMA
-from datasets4d.stats import QKEYS, QUANTILES, compute_stats, lerobot_stats
-from datasets4d.summary import AnnotationSummary, ChannelHistogram, EpisodeSummary
-from datasets4d.writer import commit_tables
+from datasets4d.core.dataset import annotation_table_schema, now_iso
+from datasets4d.core.writer import commit_tables
+from datasets4d.format.schema import EPISODES_SCHEMA, FRAMES_SCHEMA
+from datasets4d.summaries.stats import QKEYS, QUANTILES, compute_stats, lerobot_stats
+from datasets4d.summaries.summary import AnnotationSummary, ChannelHistogram, EpisodeSummary
 
-SOURCES = [("rosbag", "robot", "franka", True), ("video", "human", "", False), ("synthetic", "sim", "tabletop-gripper", True)]
+SOURCES = [
+    ("rosbag", "robot", "franka", True),
+    ("video", "human", "", False),
+    ("synthetic", "sim", "tabletop-gripper", True),
+]
 DIM = 7
 W, H = 160, 120
 
@@ -72,7 +76,9 @@ def episode_summary(rng: np.random.Generator, n: int, has_depth: bool, state: np
         img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
         s.rgb.setdefault("cam0", ChannelHistogram()).add(img)
         speed = rng.gamma(2.0, 1.0)
-        f = np.stack([np.full((H, W), speed) + rng.normal(0, 0.3, (H, W)), rng.normal(0, 0.3, (H, W))], -1).astype(np.float32)
+        f = np.stack([np.full((H, W), speed) + rng.normal(0, 0.3, (H, W)), rng.normal(0, 0.3, (H, W))], -1).astype(
+            np.float32
+        )
         flow.add({"flow": f})
     out = s.to_dict()
     out["annotations"] = {"flow.gt": {**flow.to_dict(), "frames": n}}  # the pixel maps stand for all n frames
@@ -90,8 +96,12 @@ def build(path: Path, episodes: int, frames: int, seed: int = 0) -> None:
     flow_blob = from_spec({"codec": "flow16"}).encode(np.zeros((8, 8, 2), np.float32))
     rng = np.random.default_rng(seed)
     k = [100.0, 0, 79.5, 0, 100.0, 59.5, 0, 0, 1]
-    flow_entry = {"kind": "flow", "scope": "frame", "columns": {"flow": {"codec": "flow16"}},
-                  "provenance": {"plugin": "bench", "version": "1", "time": now_iso()}}
+    flow_entry = {
+        "kind": "flow",
+        "scope": "frame",
+        "columns": {"flow": {"codec": "flow16"}},
+        "provenance": {"plugin": "bench", "version": "1", "time": now_iso()},
+    }
     frag_frames, frag_flow, rows = [], [], []
     batch: dict[str, list] = {c: [] for c in FRAMES_SCHEMA.names}
     keys: dict[str, list] = {"episode": [], "camera": [], "frame": [], "flow": []}
@@ -99,7 +109,9 @@ def build(path: Path, episodes: int, frames: int, seed: int = 0) -> None:
     def flush():
         nonlocal batch, keys
         if batch["episode"]:
-            frag_frames.extend(write_fragments(pa.table(batch, schema=FRAMES_SCHEMA), ds.table_uri("frames"), schema=FRAMES_SCHEMA))
+            frag_frames.extend(
+                write_fragments(pa.table(batch, schema=FRAMES_SCHEMA), ds.table_uri("frames"), schema=FRAMES_SCHEMA)
+            )
             schema = annotation_table_schema(flow_entry)
             frag_flow.extend(write_fragments(pa.table(keys, schema=schema), ds.table_uri("flow.gt"), schema=schema))
         batch = {c: [] for c in FRAMES_SCHEMA.names}
@@ -107,16 +119,36 @@ def build(path: Path, episodes: int, frames: int, seed: int = 0) -> None:
 
     for e in range(episodes):
         source, embodiment, robot, has_depth = SOURCES[e % len(SOURCES)]
-        state = np.cumsum(rng.normal(0, 0.02, (frames, DIM)), 0).astype(np.float32) + rng.normal(0, 1, DIM).astype(np.float32)
+        state = np.cumsum(rng.normal(0, 0.02, (frames, DIM)), 0).astype(np.float32) + rng.normal(0, 1, DIM).astype(
+            np.float32
+        )
         action = np.diff(np.vstack([state, state[-1:]]), axis=0).astype(np.float32)
-        rows.append({
-            "episode": e, "name": f"bench-{e}", "source": source, "source_uri": f"bench://{e}", "source_checksum": f"bench-{seed}-{e}",
-            "embodiment": embodiment, "robot_type": robot, "cameras": ["cam0"], "widths": [W], "heights": [H], "fps": 30.0,
-            "num_frames": frames, "row_offset": e * frames, "duration_s": frames / 30.0, "has_depth": has_depth, "has_pose": False,
-            "state_dim": DIM, "action_dim": DIM, "task": f"pick the {['red', 'green', 'blue', 'yellow'][e % 4]} block and place it",
-            "meta": json.dumps({"state_names": [f"joint{i}" for i in range(DIM)]}),
-            "summary": json.dumps(episode_summary(rng, frames, has_depth, state, action)), "ingested_at": now_iso(),
-        })
+        rows.append(
+            {
+                "episode": e,
+                "name": f"bench-{e}",
+                "source": source,
+                "source_uri": f"bench://{e}",
+                "source_checksum": f"bench-{seed}-{e}",
+                "embodiment": embodiment,
+                "robot_type": robot,
+                "cameras": ["cam0"],
+                "widths": [W],
+                "heights": [H],
+                "fps": 30.0,
+                "num_frames": frames,
+                "row_offset": e * frames,
+                "duration_s": frames / 30.0,
+                "has_depth": has_depth,
+                "has_pose": False,
+                "state_dim": DIM,
+                "action_dim": DIM,
+                "task": f"pick the {['red', 'green', 'blue', 'yellow'][e % 4]} block and place it",
+                "meta": json.dumps({"state_names": [f"joint{i}" for i in range(DIM)]}),
+                "summary": json.dumps(episode_summary(rng, frames, has_depth, state, action)),
+                "ingested_at": now_iso(),
+            }
+        )
         batch["episode"] += [e] * frames
         batch["camera"] += ["cam0"] * frames
         batch["frame"] += list(range(frames))
@@ -138,15 +170,25 @@ def build(path: Path, episodes: int, frames: int, seed: int = 0) -> None:
         if e % 200 == 0:
             print(f"  building: {e}/{episodes} episodes, {time.time() - t0:.0f} s", flush=True)
     flush()
-    frag_eps = write_fragments(pa.Table.from_pylist(rows, schema=EPISODES_SCHEMA), ds.table_uri("episodes"), schema=EPISODES_SCHEMA)
+    frag_eps = write_fragments(
+        pa.Table.from_pylist(rows, schema=EPISODES_SCHEMA), ds.table_uri("episodes"), schema=EPISODES_SCHEMA
+    )
     ann_schema = annotation_table_schema(flow_entry)
 
     def update(card, versions):
         card["tables"]["frames"], card["tables"]["episodes"] = versions["frames"], versions["episodes"]
         card["annotations"]["flow.gt"] = {**flow_entry, "version": versions["flow.gt"]}
 
-    commit_tables(ds.uri, {"frames": (FRAMES_SCHEMA, frag_frames), "episodes": (EPISODES_SCHEMA, frag_eps),
-                           "flow.gt": (ann_schema, frag_flow)}, update, "bench")
+    commit_tables(
+        ds.uri,
+        {
+            "frames": (FRAMES_SCHEMA, frag_frames),
+            "episodes": (EPISODES_SCHEMA, frag_eps),
+            "flow.gt": (ann_schema, frag_flow),
+        },
+        update,
+        "bench",
+    )
     (path / "bench.json").write_text(json.dumps({"episodes": episodes, "frames": frames, "seed": seed, "layout": 2}))
     print(f"  built {episodes * frames:,} frames in {time.time() - t0:.1f} s")
 
@@ -163,7 +205,9 @@ def cli_stats(path: Path, runs: int = 3) -> tuple[float, float]:
     for _ in range(runs):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "datasets4d.cli", "stats", str(path), "--json"], capture_output=True, text=True)
+        r = subprocess.run(
+            [sys.executable, "-m", "datasets4d.cli", "stats", str(path), "--json"], capture_output=True, text=True
+        )
         wall = time.perf_counter() - t
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -189,8 +233,10 @@ def main() -> None:
     ds = d4d.open_dataset(str(path))
     total = ds.num_frames
     summary_bytes = sum(len(s or "") for s in ds.episodes_table()["summary"].to_pylist())
-    print(f"\ndataset: {len(ds.episode_ids()):,} episodes, {total:,} frames; summaries {summary_bytes / 1e6:.1f} MB "
-          f"({summary_bytes / len(ds.episode_ids()) / 1e3:.1f} kB per episode)")
+    print(
+        f"\ndataset: {len(ds.episode_ids()):,} episodes, {total:,} frames; summaries {summary_bytes / 1e6:.1f} MB "
+        f"({summary_bytes / len(ds.episode_ids()) / 1e3:.1f} kB per episode)"
+    )
 
     t_cli, cpu_cli = cli_stats(path)
     t = time.perf_counter()
@@ -205,7 +251,9 @@ def main() -> None:
     meta = d4d.open_dataset(str(path)).frames.to_table(columns=["state", "action"])
     state = np.asarray(meta["state"].combine_chunks().flatten()).reshape(-1, DIM).astype(np.float64)
     action = np.asarray(meta["action"].combine_chunks().flatten()).reshape(-1, DIM).astype(np.float64)
-    truth = {k: (v.mean(0), v.std(0), np.quantile(v, QUANTILES, axis=0)) for k, v in (("state", state), ("action", action))}
+    truth = {
+        k: (v.mean(0), v.std(0), np.quantile(v, QUANTILES, axis=0)) for k, v in (("state", state), ("action", action))
+    }
     t_scan = time.perf_counter() - t
     # baseline 2: decoding every frame blob, extrapolated from 2,000 real 640x480 JPEG decodes
     frame = cv2.imencode(".jpg", np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8))[1].tobytes()
@@ -249,10 +297,14 @@ def main() -> None:
     ]
     for name, v in rows:
         print(f"{name:<58} {v:>9.3f} {v / t_cli:>12.2f}x")
-    print(f"\nstate/action quantiles vs numpy on all {total:,} frames: max |error| {err:.2e}, within the sketch's bound: {within}")
+    print(
+        f"\nstate/action quantiles vs numpy on all {total:,} frames: max |error| {err:.2e}, within the sketch's bound: {within}"
+    )
     print(f"machine load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"target: d4d stats on {total:,} frames <= 2 s: wall {t_cli:.2f} s ({'met' if t_cli <= 2.0 else 'missed'}), "
-          f"CPU {cpu_cli:.2f} s ({'met' if cpu_cli <= 2.0 else 'missed'} on an idle machine)")
+    print(
+        f"target: d4d stats on {total:,} frames <= 2 s: wall {t_cli:.2f} s ({'met' if t_cli <= 2.0 else 'missed'}), "
+        f"CPU {cpu_cli:.2f} s ({'met' if cpu_cli <= 2.0 else 'missed'} on an idle machine)"
+    )
 
 
 if __name__ == "__main__":

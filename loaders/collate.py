@@ -14,11 +14,18 @@ from typing import Any
 import numpy as np
 import torch
 
-from .shm import MIN_POOLED_BYTES, SharedArray, apply_layout
+from loaders.shm import MIN_POOLED_BYTES, SharedArray, apply_layout
 
-_TORCH = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64,
-          np.dtype(np.int64): torch.int64, np.dtype(np.bool_): torch.bool, np.dtype(np.uint16): torch.uint16,
-          np.dtype(np.int16): torch.int16, np.dtype(np.int32): torch.int32}
+_TORCH = {
+    np.dtype(np.uint8): torch.uint8,
+    np.dtype(np.float32): torch.float32,
+    np.dtype(np.float64): torch.float64,
+    np.dtype(np.int64): torch.int64,
+    np.dtype(np.bool_): torch.bool,
+    np.dtype(np.uint16): torch.uint16,
+    np.dtype(np.int16): torch.int16,
+    np.dtype(np.int32): torch.int32,
+}
 
 
 class Arena:
@@ -109,8 +116,14 @@ def stack_samples(samples: list[dict[str, Any]], arena: Arena) -> dict[str, Any]
         v = np.asarray(v)
         shapes = {np.shape(s[k]) for s in samples}
         if len(shapes) != 1:
-            raise ValueError(f"{k}: clips of one batch have different shapes {sorted(shapes)}; add a Resize/Crop transform")
-        dst = arena.empty((len(samples),) + v.shape, v.dtype) if v.nbytes > 1 << 16 else np.empty((len(samples),) + v.shape, v.dtype)
+            raise ValueError(
+                f"{k}: clips of one batch have different shapes {sorted(shapes)}; add a Resize/Crop transform"
+            )
+        dst = (
+            arena.empty((len(samples),) + v.shape, v.dtype)
+            if v.nbytes > 1 << 16
+            else np.empty((len(samples),) + v.shape, v.dtype)
+        )
         for i, s in enumerate(samples):
             dst[i] = s[k]
         out[k] = dst

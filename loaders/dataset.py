@@ -15,16 +15,16 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
-from .collate import Arena, collate, stack_samples
-from .errors import ClipLengthError, LoaderError, ModalityError
-from .mixing import EpochOrder, group_segments
-from .probe import EPISODE_COLUMNS, probe
-from .partition import dist_env, num_rank_batches, worker_batches, worker_env
-from .reader import PLAIN, ClipReader, ReadPlan
-from .sampling import build_index, clip_offsets
-from .shm import SLOTS_PER_WORKER, PoolControl
-from .state import LoaderState, fingerprint
-from .transforms import derive_sceneflow
+from loaders.collate import Arena, collate, stack_samples
+from loaders.errors import ClipLengthError, LoaderError, ModalityError
+from loaders.mixing import EpochOrder, group_segments
+from loaders.partition import dist_env, num_rank_batches, worker_batches, worker_env
+from loaders.probe import EPISODE_COLUMNS, probe
+from loaders.reader import PLAIN, ClipReader, ReadPlan
+from loaders.sampling import build_index, clip_offsets
+from loaders.shm import SLOTS_PER_WORKER, PoolControl
+from loaders.state import LoaderState, fingerprint
+from loaders.transforms import derive_sceneflow
 
 # Workers reopen the dataset after the fork (reader.LazyDataset), so Lance's generic
 # "not fork-safe" warning, printed at every fork once lance is imported, does not apply here.
@@ -60,7 +60,9 @@ class _Clips:
         transforms: Sequence[Any] = (),
     ) -> None:
         if clip_len < 1 or frame_step < 1 or chunk < 0:
-            raise LoaderError(f"need clip_len >= 1, frame_step >= 1 and chunk >= 0 (got {clip_len}, {frame_step}, {chunk})")
+            raise LoaderError(
+                f"need clip_len >= 1, frame_step >= 1 and chunk >= 0 (got {clip_len}, {frame_step}, {chunk})"
+            )
         self.clip_len, self.frame_step, self.seed, self.shuffle = clip_len, frame_step, seed, shuffle
         self.transforms = list(transforms)
         self.epoch = 0
@@ -86,7 +88,9 @@ class _Clips:
                 raise ModalityError(f"{self.uri}: no camera {_few(absent)} (cameras: {_few(sorted(present))})")
 
         deltas = self._frame_deltas(eps, delta_timestamps or {}, chunk)
-        mods = list(dict.fromkeys([*modalities, *(k for k in deltas if k != "action_chunk"), *(("action",) if chunk else ())]))
+        mods = list(
+            dict.fromkeys([*modalities, *(k for k in deltas if k != "action_chunk"), *(("action",) if chunk else ())])
+        )
         self.modalities = tuple(mods)
         self.offsets = clip_offsets(clip_len, frame_step)
         span = (clip_len - 1) * frame_step + 1
@@ -104,8 +108,13 @@ class _Clips:
         if "sceneflow" in mods:
             read |= {"depth", "flow", "intrinsics"}
         self.plan = ReadPlan(
-            uri=self.uri, index=self.index, modalities=tuple(sorted(read)), offsets=self.offsets, deltas=deltas,
-            flow=flow_ann, caption=caption if "caption" in mods else None,
+            uri=self.uri,
+            index=self.index,
+            modalities=tuple(sorted(read)),
+            offsets=self.offsets,
+            deltas=deltas,
+            flow=flow_ann,
+            caption=caption if "caption" in mods else None,
             tasks={e["episode"]: e["task"] or "" for e in eps} if caption == "task" and "caption" in mods else {},
         )
         self.reader = ClipReader(self.plan)
@@ -120,32 +129,46 @@ class _Clips:
             groups, weights = [("all", np.flatnonzero(self.index.count > 0))], [1.0]
         self.order = EpochOrder(self.index, groups, weights, seed, shuffle, epoch_size)
         self.sampler_params = {
-            "clip_len": clip_len, "frame_step": frame_step, "cameras": list(cameras) if cameras else None,
-            "episodes": sorted(int(e) for e in episodes) if episodes is not None else None, "seed": seed,
-            "shuffle": shuffle, "mix": dict(mix) if mix else None, "mix_by": mix_by if mix else None,
-            "epoch_size": epoch_size, "deltas": {k: v.tolist() for k, v in deltas.items()},
+            "clip_len": clip_len,
+            "frame_step": frame_step,
+            "cameras": list(cameras) if cameras else None,
+            "episodes": sorted(int(e) for e in episodes) if episodes is not None else None,
+            "seed": seed,
+            "shuffle": shuffle,
+            "mix": dict(mix) if mix else None,
+            "mix_by": mix_by if mix else None,
+            "epoch_size": epoch_size,
+            "deltas": {k: v.tolist() for k, v in deltas.items()},
         }
         self.fingerprint = fingerprint(self.uri, self.commit, self.sampler_params)
 
     # ----- validation ----------------------------------------------------------------------------
 
     @staticmethod
-    def _frame_deltas(eps: list[dict], delta_timestamps: Mapping[str, Sequence[float]], chunk: int) -> dict[str, np.ndarray]:
+    def _frame_deltas(
+        eps: list[dict], delta_timestamps: Mapping[str, Sequence[float]], chunk: int
+    ) -> dict[str, np.ndarray]:
         """LeRobot-style delta_timestamps (seconds from the anchor frame) -> frame offsets per key."""
         out: dict[str, np.ndarray] = {}
         if delta_timestamps:
             rates = sorted({float(e["fps"]) for e in eps})
             if len(rates) != 1:
-                raise LoaderError(f"delta_timestamps need one frame rate, the selected episodes have {rates}; select episodes")
+                raise LoaderError(
+                    f"delta_timestamps need one frame rate, the selected episodes have {rates}; select episodes"
+                )
             fps = rates[0]
             for key, dts in delta_timestamps.items():
                 if key not in KNOWN and "/" not in key or key in ("flow", "sceneflow", "caption"):
-                    raise LoaderError(f"delta_timestamps key {key!r} is not a per-frame modality ({', '.join(PLAIN)}, rgb, ann/col)")
+                    raise LoaderError(
+                        f"delta_timestamps key {key!r} is not a per-frame modality ({', '.join(PLAIN)}, rgb, ann/col)"
+                    )
                 frames = np.asarray(dts, np.float64) * fps
                 off = np.rint(frames).astype(np.int64)
                 bad = np.abs(frames - off) > 1e-4 * fps
                 if bad.any() or len(off) == 0:
-                    raise LoaderError(f"delta_timestamps[{key!r}]: {np.asarray(dts)[bad].tolist() or dts} are not multiples of 1/{fps:g} s")
+                    raise LoaderError(
+                        f"delta_timestamps[{key!r}]: {np.asarray(dts)[bad].tolist() or dts} are not multiples of 1/{fps:g} s"
+                    )
                 out[key] = off
         if chunk:
             out["action_chunk"] = np.arange(chunk, dtype=np.int64)
@@ -155,14 +178,18 @@ class _Clips:
         """Raise ModalityError for anything asked that the selected episodes lack; returns the flow (ann, col)."""
         unknown = [m for m in mods if m not in KNOWN and "/" not in m]
         if unknown:
-            raise ModalityError(f"unknown modality {_few(unknown)} (known: {', '.join(KNOWN)}, or an annotation column as NAME/COLUMN)")
+            raise ModalityError(
+                f"unknown modality {_few(unknown)} (known: {', '.join(KNOWN)}, or an annotation column as NAME/COLUMN)"
+            )
         anns = facts["annotations"]
         names = _few(sorted(anns)) or "none"
 
         def need(flag: str, what: str) -> None:
             lacking = [e["episode"] for e in eps if not e[flag]]
             if lacking:
-                raise ModalityError(f"{self.uri}: {what} asked for, but episode(s) {_few(lacking)} have none (select episodes or drop it)")
+                raise ModalityError(
+                    f"{self.uri}: {what} asked for, but episode(s) {_few(lacking)} have none (select episodes or drop it)"
+                )
 
         if "depth" in mods or "sceneflow" in mods:
             need("has_depth", "depth")
@@ -177,7 +204,9 @@ class _Clips:
         flow_ann = None
         if "flow" in mods or "sceneflow" in mods:
             if self.frame_step != 1 or self.clip_len < 2:
-                raise LoaderError("flow / sceneflow need frame_step == 1 and clip_len >= 2 (stored flow is frame t -> t+1)")
+                raise LoaderError(
+                    "flow / sceneflow need frame_step == 1 and clip_len >= 2 (stored flow is frame t -> t+1)"
+                )
             name = facts["flow"]
             if name is None:
                 what = "no flow annotation" if flow == "auto" else f"no flow annotation {flow!r}"
@@ -186,7 +215,9 @@ class _Clips:
             flow_ann = (name, "flow" if "flow" in cols else cols[0])
             self._check_coverage(facts, name, eps)
         if "sceneflow" in mods and facts["no_intrinsics"]:
-            raise ModalityError(f"{self.uri}: sceneflow needs intrinsics, episode(s) {_few(facts['no_intrinsics'])} have none")
+            raise ModalityError(
+                f"{self.uri}: sceneflow needs intrinsics, episode(s) {_few(facts['no_intrinsics'])} have none"
+            )
         for m in mods:
             if "/" in m:
                 ann, col = m.split("/", 1)
@@ -195,7 +226,9 @@ class _Clips:
                 self._check_coverage(facts, ann, eps)
         if "caption" in mods and caption != "task":
             if caption not in anns:
-                raise ModalityError(f"{self.uri}: caption annotation {caption!r} not found (use caption='task' or one of {names})")
+                raise ModalityError(
+                    f"{self.uri}: caption annotation {caption!r} not found (use caption='task' or one of {names})"
+                )
             self._check_coverage(facts, caption, eps)
         return flow_ann
 
@@ -212,14 +245,21 @@ class _Clips:
     def describe(self) -> str:
         return f"{self.uri} at commit {self.commit}"
 
-    def read_positions(self, positions: np.ndarray, epoch: int, shared: bool, pool=None, token: str = "") -> dict[str, Any]:
+    def read_positions(
+        self, positions: np.ndarray, epoch: int, shared: bool, pool=None, token: str = ""
+    ) -> dict[str, Any]:
         """The collated batch of these epoch positions (the unit every flavour reads)."""
         arena = Arena(shared, pool, token)
         group, seg, anchor = self.order.locate(positions, epoch)
         raw = self.reader.read(seg, anchor, np.empty if self.transforms else arena.empty)
         if "sceneflow" in self.modalities:
-            raw["sceneflow"] = derive_sceneflow(raw["depth"][:, :-1], raw["depth"][:, 1:], raw["flow"],
-                                                raw["intrinsics"][:, :-1], raw["intrinsics"][:, 1:])
+            raw["sceneflow"] = derive_sceneflow(
+                raw["depth"][:, :-1],
+                raw["depth"][:, 1:],
+                raw["flow"],
+                raw["intrinsics"][:, :-1],
+                raw["intrinsics"][:, 1:],
+            )
         for k in ("depth", "flow"):
             if k in raw and k not in self.modalities:
                 del raw[k]
@@ -269,10 +309,20 @@ class ClipDataset(IterableDataset, _Clips):
     `state_dict` / `load_state_dict` (or pass state_dict= to the constructor).
     """
 
-    def __init__(self, uri: str, modalities: Sequence[str] = ("rgb", "depth", "flow"), clip_len: int = 8,
-                 frame_step: int = 1, cameras: Sequence[str] | None = None, seed: int = 0, *,
-                 batch_size: int | None = 8, drop_last: bool = False, state_dict: Mapping[str, Any] | None = None,
-                 **options: Any) -> None:
+    def __init__(
+        self,
+        uri: str,
+        modalities: Sequence[str] = ("rgb", "depth", "flow"),
+        clip_len: int = 8,
+        frame_step: int = 1,
+        cameras: Sequence[str] | None = None,
+        seed: int = 0,
+        *,
+        batch_size: int | None = 8,
+        drop_last: bool = False,
+        state_dict: Mapping[str, Any] | None = None,
+        **options: Any,
+    ) -> None:
         _Clips.__init__(self, uri, modalities, clip_len, frame_step, cameras, seed=seed, **options)
         if batch_size is not None and batch_size < 1:
             raise LoaderError(f"batch_size must be >= 1 or None, got {batch_size}")
@@ -306,8 +356,14 @@ class ClipDataset(IterableDataset, _Clips):
         if shared:
             _quiet_worker()
         control = self.pool_control if shared else None
-        pool = control.pool(worker) if control is not None and len(control.issued) >= num_workers * SLOTS_PER_WORKER else None
-        for lo, hi in worker_batches(len(self.order), self.start, rank, world, worker, num_workers, self._unit(), self.drop_last):
+        pool = (
+            control.pool(worker)
+            if control is not None and len(control.issued) >= num_workers * SLOTS_PER_WORKER
+            else None
+        )
+        for lo, hi in worker_batches(
+            len(self.order), self.start, rank, world, worker, num_workers, self._unit(), self.drop_last
+        ):
             batch = self.read_positions(np.arange(lo, hi), self.epoch, shared, pool, control.token if pool else "")
             yield batch if self.batch_size else _unbatch(batch)
 
@@ -389,9 +445,18 @@ class ClipMapDataset(Dataset, _Clips):
     DataLoader's default collate stacks them (RGB becomes contiguous NCHW there).
     """
 
-    def __init__(self, uri: str, modalities: Sequence[str] = ("rgb", "depth", "flow"), clip_len: int = 8,
-                 frame_step: int = 1, cameras: Sequence[str] | None = None, seed: int = 0, *,
-                 shuffle: bool = False, **options: Any) -> None:
+    def __init__(
+        self,
+        uri: str,
+        modalities: Sequence[str] = ("rgb", "depth", "flow"),
+        clip_len: int = 8,
+        frame_step: int = 1,
+        cameras: Sequence[str] | None = None,
+        seed: int = 0,
+        *,
+        shuffle: bool = False,
+        **options: Any,
+    ) -> None:
         _Clips.__init__(self, uri, modalities, clip_len, frame_step, cameras, seed=seed, shuffle=shuffle, **options)
 
     def set_epoch(self, epoch: int) -> None:

@@ -14,9 +14,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .errors import LoaderError
-from .sampling import ClipIndex
-from .shuffle import derive_key, permute
+from loaders.errors import LoaderError
+from loaders.sampling import ClipIndex
+from loaders.shuffle import derive_key, permute
 
 
 def allocate(weights: Sequence[float], epoch_size: int) -> np.ndarray:
@@ -29,7 +29,9 @@ def allocate(weights: Sequence[float], epoch_size: int) -> np.ndarray:
     return counts
 
 
-def group_segments(index: ClipIndex, episode_groups: Mapping[int, str], weights: Mapping[str, float]) -> list[tuple[str, np.ndarray]]:
+def group_segments(
+    index: ClipIndex, episode_groups: Mapping[int, str], weights: Mapping[str, float]
+) -> list[tuple[str, np.ndarray]]:
     """Segments of the index per weighted group (episodes of groups without a weight are left out)."""
     bad = {g: w for g, w in weights.items() if not (w >= 0)}
     if bad or not any(w > 0 for w in weights.values()):

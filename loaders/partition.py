@@ -37,7 +37,9 @@ def worker_env() -> tuple[int, int]:
     return (0, 1) if info is None else (info.id, info.num_workers)
 
 
-def rank_batches(total: int, start: int, rank: int, world: int, batch_size: int, drop_last: bool) -> Iterator[tuple[int, int]]:
+def rank_batches(
+    total: int, start: int, rank: int, world: int, batch_size: int, drop_last: bool
+) -> Iterator[tuple[int, int]]:
     """Position ranges [lo, hi) of rank `rank`'s batches from global position `start` to `total`."""
     step = world * batch_size
     base = start
@@ -49,8 +51,9 @@ def rank_batches(total: int, start: int, rank: int, world: int, batch_size: int,
         base += step
 
 
-def worker_batches(total: int, start: int, rank: int, world: int, worker: int, num_workers: int,
-                   batch_size: int, drop_last: bool) -> Iterator[tuple[int, int]]:
+def worker_batches(
+    total: int, start: int, rank: int, world: int, worker: int, num_workers: int, batch_size: int, drop_last: bool
+) -> Iterator[tuple[int, int]]:
     """This worker's share of the rank's batches: every num_workers-th, from its own offset."""
     for k, rng in enumerate(rank_batches(total, start, rank, world, batch_size, drop_last)):
         if k % num_workers == worker:

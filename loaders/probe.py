@@ -17,8 +17,23 @@ import subprocess
 import sys
 from typing import Any
 
-EPISODE_COLUMNS = ("episode", "cameras", "widths", "heights", "fps", "num_frames", "row_offset", "has_depth", "has_pose",
-                   "state_dim", "action_dim", "task", "source", "embodiment", "robot_type")
+EPISODE_COLUMNS = (
+    "episode",
+    "cameras",
+    "widths",
+    "heights",
+    "fps",
+    "num_frames",
+    "row_offset",
+    "has_depth",
+    "has_pose",
+    "state_dim",
+    "action_dim",
+    "task",
+    "source",
+    "embodiment",
+    "robot_type",
+)
 
 
 def pick_flow(annotations: dict[str, dict], flow: str) -> str | None:
@@ -35,13 +50,12 @@ def pick_flow(annotations: dict[str, dict], flow: str) -> str | None:
 
 def collect(uri: str, annotations: list[str], flow: str | None, intrinsics: bool) -> dict[str, Any]:
     """Card, episodes, annotation coverage and intrinsics presence of a dataset (plain JSON-able data)."""
-    import datasets4d
+    from datasets4d.core.dataset import open_dataset
     from datasets4d.errors import D4DError
-
-    from .errors import StorageError
+    from loaders.errors import StorageError
 
     try:
-        ds = datasets4d.open_dataset(uri)
+        ds = open_dataset(uri)
         episodes = ds.episodes_table().select(list(EPISODE_COLUMNS)).to_pylist()
     except D4DError:
         raise
@@ -57,19 +71,30 @@ def collect(uri: str, annotations: list[str], flow: str | None, intrinsics: bool
     if intrinsics and episodes:
         col = ds.frames.take([e["row_offset"] for e in episodes], columns=["intrinsics"]).column("intrinsics")
         no_k = [e["episode"] for e, null in zip(episodes, col.is_null().to_pylist()) if null]
-    return {"uri": ds.uri, "commit": ds.version, "annotations": anns, "episodes": episodes, "flow": flow_name,
-            "coverage": coverage, "no_intrinsics": no_k}
+    return {
+        "uri": ds.uri,
+        "commit": ds.version,
+        "annotations": anns,
+        "episodes": episodes,
+        "flow": flow_name,
+        "coverage": coverage,
+        "no_intrinsics": no_k,
+    }
 
 
 _CACHE: dict[tuple, dict[str, Any]] = {}
 
 
-def probe(uri: str, annotations: list[str], flow: str | None, intrinsics: bool, timeout_s: float = 300) -> dict[str, Any]:
+def probe(
+    uri: str, annotations: list[str], flow: str | None, intrinsics: bool, timeout_s: float = 300
+) -> dict[str, Any]:
     """:func:`collect` in a fresh interpreter; its D4DError comes back as the same class and message.
 
     Local datasets are cached by their card's mtime and size (a commit replaces the card).
     """
-    request = json.dumps({"uri": str(uri), "annotations": sorted(set(annotations)), "flow": flow, "intrinsics": intrinsics})
+    request = json.dumps(
+        {"uri": str(uri), "annotations": sorted(set(annotations)), "flow": flow, "intrinsics": intrinsics}
+    )
     key = None
     if "://" not in str(uri) or str(uri).startswith("file://"):
         card = os.path.join(os.path.abspath(os.path.expanduser(str(uri).removeprefix("file://"))), "dataset.json")
@@ -88,16 +113,20 @@ def probe(uri: str, annotations: list[str], flow: str | None, intrinsics: bool, 
 
 def _probe_subprocess(uri: str, request: str, timeout_s: float) -> dict[str, Any]:
     try:
-        out = subprocess.run([sys.executable, "-m", "loaders.probe"], input=request, capture_output=True, text=True, timeout=timeout_s)
+        out = subprocess.run(
+            [sys.executable, "-m", "loaders.probe"], input=request, capture_output=True, text=True, timeout=timeout_s
+        )
     except subprocess.TimeoutExpired:
-        from .errors import StorageError
+        from loaders.errors import StorageError
 
         raise StorageError(f"{uri}: no answer from the storage within {timeout_s:.0f} s") from None
     lines = out.stdout.strip().splitlines()
     if out.returncode != 0 or not lines:
-        from .errors import LoaderError
+        from loaders.errors import LoaderError
 
-        raise LoaderError(f"{uri}: probing the dataset failed ({(out.stderr.strip().splitlines() or ['no output'])[-1][:300]})")
+        raise LoaderError(
+            f"{uri}: probing the dataset failed ({(out.stderr.strip().splitlines() or ['no output'])[-1][:300]})"
+        )
     reply = json.loads(lines[-1])
     if "error" in reply:
         raise _error_class(reply["error"])(reply["message"])
@@ -106,8 +135,7 @@ def _probe_subprocess(uri: str, request: str, timeout_s: float) -> dict[str, Any
 
 def _error_class(name: str) -> type:
     import datasets4d.errors as core
-
-    from . import errors as ours
+    from loaders import errors as ours
 
     for mod in (ours, core):
         cls = getattr(mod, name, None)

@@ -18,11 +18,10 @@ import av
 import numpy as np
 import pyarrow as pa
 
-import datasets4d
 from datasets4d.codecs.video import i420_to_rgb
-
-from .errors import LoaderError
-from .sampling import ClipIndex
+from datasets4d.core.dataset import Dataset, open_dataset
+from loaders.errors import LoaderError
+from loaders.sampling import ClipIndex
 
 Alloc = Callable[[tuple[int, ...], Any], np.ndarray]
 PLAIN = ("depth", "intrinsics", "pose", "state", "action", "timestamp")
@@ -34,7 +33,9 @@ class ReadPlan:
 
     uri: str
     index: ClipIndex
-    modalities: tuple[str, ...]  # rgb, depth, flow, sceneflow, intrinsics, pose, state, action, timestamp, caption, "ann/col"
+    modalities: tuple[
+        str, ...
+    ]  # rgb, depth, flow, sceneflow, intrinsics, pose, state, action, timestamp, caption, "ann/col"
     offsets: np.ndarray  # clip frame offsets relative to the anchor
     deltas: dict[str, np.ndarray] = field(default_factory=dict)  # key -> frame offsets, padded at episode edges
     flow: tuple[str, str] | None = None  # (annotation, column) of the flow
@@ -47,12 +48,12 @@ class LazyDataset:
 
     def __init__(self, uri: str) -> None:
         self.uri = uri
-        self._ds: datasets4d.Dataset | None = None
+        self._ds: Dataset | None = None
         self._pid = -1
 
-    def get(self) -> datasets4d.Dataset:
+    def get(self) -> Dataset:
         if self._ds is None or self._pid != os.getpid():
-            self._ds = datasets4d.open_dataset(self.uri)
+            self._ds = open_dataset(self.uri)
             self._pid = os.getpid()
         return self._ds
 
@@ -95,7 +96,7 @@ class ClipReader:
         self._ann_first: dict[str, np.ndarray] = {}
 
     @property
-    def ds(self) -> datasets4d.Dataset:
+    def ds(self) -> Dataset:
         return self.lazy.get()
 
     # ----- frames per key ----------------------------------------------------------------------
@@ -152,8 +153,10 @@ class ClipReader:
         B, L = frames.shape
         wh = set(zip(idx.width[seg].tolist(), idx.height[seg].tolist()))
         if len(wh) != 1:
-            raise LoaderError(f"{self.plan.uri}: clips of one batch have different image sizes {sorted(wh)}; add a Resize transform")
-        (w, h), = wh
+            raise LoaderError(
+                f"{self.plan.uri}: clips of one batch have different image sizes {sorted(wh)}; add a Resize transform"
+            )
+        ((w, h),) = wh
         out = alloc((B, L, h, w, 3), np.uint8)
         if codec.kind == "video":
             self._decode_video(codec, seg, frames, out, w, h)
@@ -188,7 +191,9 @@ class ClipReader:
                 self._decode_run(codec, packets, wanted, out[b], scratch)
             except (av.FFmpegError, ValueError) as e:
                 ep = int(idx.episode[seg[b]])
-                raise LoaderError(f"{self.plan.uri}: episode {ep} frames {key}-{last}: cannot decode {codec.name} ({e})") from None
+                raise LoaderError(
+                    f"{self.plan.uri}: episode {ep} frames {key}-{last}: cannot decode {codec.name} ({e})"
+                ) from None
 
     @staticmethod
     def _decode_run(codec, packets: list, wanted: dict[int, list[int]], dst: np.ndarray, scratch: np.ndarray) -> None:
@@ -256,15 +261,20 @@ class ClipReader:
             where = self.ds.annotation_index(ann)
             idx = self.plan.index
             self._ann_first[ann] = np.array(
-                [where.get((int(e), idx.camera_names[c]), (-1, 0))[0] for e, c in zip(idx.episode, idx.camera)], np.int64
+                [where.get((int(e), idx.camera_names[c]), (-1, 0))[0] for e, c in zip(idx.episode, idx.camera)],
+                np.int64,
             )
         return self._ann_first[ann]
 
-    def _read_annotation(self, ann_col: tuple[str, str], seg: np.ndarray, frames: np.ndarray, alloc: Alloc, dtype) -> np.ndarray:
+    def _read_annotation(
+        self, ann_col: tuple[str, str], seg: np.ndarray, frames: np.ndarray, alloc: Alloc, dtype
+    ) -> np.ndarray:
         ann, col = ann_col
         first = self._annotation_first(ann)[seg]
         if (first < 0).any():
-            raise LoaderError(f"{self.plan.uri}: annotation {ann!r} does not cover episode {int(self.plan.index.episode[seg[first < 0][0]])}")
+            raise LoaderError(
+                f"{self.plan.uri}: annotation {ann!r} does not cover episode {int(self.plan.index.episode[seg[first < 0][0]])}"
+            )
         rows = first[:, None] + frames
         uniq, inv = np.unique(rows, return_inverse=True)
         codec = self.ds.codec(f"{ann}/{col}")

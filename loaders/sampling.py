@@ -13,8 +13,18 @@ from typing import Sequence
 
 import numpy as np
 
-
-FIELDS = ("episode", "camera", "camera_pos", "num_cameras", "row_offset", "num_frames", "width", "height", "first_anchor", "count")
+FIELDS = (
+    "episode",
+    "camera",
+    "camera_pos",
+    "num_cameras",
+    "row_offset",
+    "num_frames",
+    "width",
+    "height",
+    "first_anchor",
+    "count",
+)
 
 
 @dataclass(frozen=True)
@@ -85,9 +95,24 @@ def build_index(episodes: Sequence[dict], cameras: Sequence[str] | None, span: i
             if cam not in cam_id:
                 continue
             n = int(e["num_frames"])
-            for k, v in (("episode", e["episode"]), ("camera", cam_id[cam]), ("camera_pos", pos), ("num_cameras", len(e["cameras"])),
-                         ("row_offset", e["row_offset"]), ("num_frames", n), ("width", widths[pos]), ("height", heights[pos]),
-                         ("first_anchor", span - 1), ("count", max(0, n - span + 1))):
+            for k, v in (
+                ("episode", e["episode"]),
+                ("camera", cam_id[cam]),
+                ("camera_pos", pos),
+                ("num_cameras", len(e["cameras"])),
+                ("row_offset", e["row_offset"]),
+                ("num_frames", n),
+                ("width", widths[pos]),
+                ("height", heights[pos]),
+                ("first_anchor", span - 1),
+                ("count", max(0, n - span + 1)),
+            ):
                 cols[k].append(int(v))
-    dtypes = {"camera": np.int32, "camera_pos": np.int32, "num_cameras": np.int32, "width": np.int32, "height": np.int32}
+    dtypes = {
+        "camera": np.int32,
+        "camera_pos": np.int32,
+        "num_cameras": np.int32,
+        "width": np.int32,
+        "height": np.int32,
+    }
     return ClipIndex(**{k: np.asarray(v, dtypes.get(k, np.int64)) for k, v in cols.items()}, camera_names=tuple(names))

@@ -30,8 +30,16 @@ import torch
 SLOTS_PER_WORKER = 12  # batches in flight (prefetch) + batches the trainer still holds
 MIN_POOLED_BYTES = 1 << 20  # smaller arrays go through torch's own sharing
 _REGISTRY: dict[str, Any] = {}  # token -> released array, in the trainer process
-_TORCH_DTYPES = {"uint8": torch.uint8, "float32": torch.float32, "bool": torch.bool, "float64": torch.float64,
-                 "int64": torch.int64, "uint16": torch.uint16, "int16": torch.int16, "int32": torch.int32}
+_TORCH_DTYPES = {
+    "uint8": torch.uint8,
+    "float32": torch.float32,
+    "bool": torch.bool,
+    "float64": torch.float64,
+    "int64": torch.int64,
+    "uint16": torch.uint16,
+    "int16": torch.int16,
+    "int32": torch.int32,
+}
 
 
 class PoolControl:
@@ -108,8 +116,16 @@ class SharedArray:
         self.layout: tuple[str, tuple] = ("none", ())
 
     def __reduce__(self):
-        return _rebuild, (DupFd(self.block.fd), self.block.nbytes, self.token, self.block.slot, self.ticket,
-                          self.shape, self.dtype.name, self.layout)
+        return _rebuild, (
+            DupFd(self.block.fd),
+            self.block.nbytes,
+            self.token,
+            self.block.slot,
+            self.ticket,
+            self.shape,
+            self.dtype.name,
+            self.layout,
+        )
 
 
 def _rebuild(fd, nbytes: int, token: str, slot: int, ticket: int, shape, dtype: str, layout) -> torch.Tensor:

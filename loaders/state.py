@@ -14,7 +14,7 @@ import json
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping
 
-from .errors import ResumeError
+from loaders.errors import ResumeError
 
 STATE_VERSION = 1
 
@@ -42,8 +42,11 @@ class LoaderState:
     def from_dict(cls, state: Mapping[str, Any], expected: str, here: str, epoch_length: int) -> "LoaderState":
         """Validate a state_dict against this loader's fingerprint; ResumeError if it is not ours."""
         try:
-            st = cls(**{k: state[k] for k in ("epoch", "consumed", "fingerprint")},
-                     description=state.get("description", ""), version=int(state.get("version", STATE_VERSION)))
+            st = cls(
+                **{k: state[k] for k in ("epoch", "consumed", "fingerprint")},
+                description=state.get("description", ""),
+                version=int(state.get("version", STATE_VERSION)),
+            )
         except (KeyError, TypeError) as e:
             raise ResumeError(f"not a loader state_dict (missing {e})") from None
         if st.version != STATE_VERSION:

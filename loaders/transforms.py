@@ -18,7 +18,9 @@ import numpy as np
 IMAGE_KEYS_NEAREST = ("depth", "flow", "sceneflow")  # resampled without mixing neighbours (edges, NaN)
 
 
-def derive_sceneflow(depth0: np.ndarray, depth1: np.ndarray, flow: np.ndarray, k0: np.ndarray, k1: np.ndarray) -> np.ndarray:
+def derive_sceneflow(
+    depth0: np.ndarray, depth1: np.ndarray, flow: np.ndarray, k0: np.ndarray, k1: np.ndarray
+) -> np.ndarray:
     """Scene flow [..., H, W, 3] in metres from depth of t and t+1, flow t->t+1 and K (FORMAT.md).
 
     P_t = D_t(u,v) K_t^-1 [u,v,1]; P_t+1 = D_t+1(u+du, v+dv) K_t+1^-1 [u+du, v+dv, 1]; f = P_t+1 - P_t.
@@ -39,8 +41,12 @@ def derive_sceneflow(depth0: np.ndarray, depth1: np.ndarray, flow: np.ndarray, k
         v1 = v + fl[i, ..., 1]
         ok_flow = np.isfinite(u1) & np.isfinite(v1)
         mu, mv = np.where(ok_flow, u1, -10).astype(np.float32), np.where(ok_flow, v1, -10).astype(np.float32)
-        z1 = cv2.remap(d1[i].astype(np.float32), mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        valid1 = cv2.remap((d1[i] > 0).astype(np.float32), mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        z1 = cv2.remap(
+            d1[i].astype(np.float32), mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
+        valid1 = cv2.remap(
+            (d1[i] > 0).astype(np.float32), mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
         ok = ok_flow & (d0[i] > 0) & (valid1 > 1 - 1e-6)
         p0 = _unproject(ka[i], u, v, d0[i])
         p1 = _unproject(kb[i], mu, mv, z1)
@@ -49,7 +55,7 @@ def derive_sceneflow(depth0: np.ndarray, depth1: np.ndarray, flow: np.ndarray, k
 
 
 def _unproject(K: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """z K^-1 [u, v, 1] for every pixel -> [H, W, 3] float32 (no skew assumed beyond K's own)."""
+    """Z K^-1 [u, v, 1] for every pixel -> [H, W, 3] float32 (no skew assumed beyond K's own)."""
     fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
     y = (v - cy) / fy
     x = (u - cx - s * y) / fx
@@ -57,7 +63,11 @@ def _unproject(K: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np
 
 
 def _image_keys(sample: dict) -> list[str]:
-    return [k for k in sample if k in ("rgb", *IMAGE_KEYS_NEAREST) or ("/" in k and isinstance(sample[k], np.ndarray) and sample[k].ndim >= 3)]
+    return [
+        k
+        for k in sample
+        if k in ("rgb", *IMAGE_KEYS_NEAREST) or ("/" in k and isinstance(sample[k], np.ndarray) and sample[k].ndim >= 3)
+    ]
 
 
 @dataclass

@@ -13,7 +13,7 @@ from typing import Iterator
 
 import pytest
 
-from datasets4d.engines.ray_engine import LOCAL_CLUSTER_ENV
+from datasets4d.engine.ray_annotate import LOCAL_CLUSTER_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
@@ -28,7 +28,9 @@ for _k, _v in LOCAL_CLUSTER_ENV.items():
 def run_d4d(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
     """Run the real `d4d` CLI in a subprocess, capturing its output."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.run([sys.executable, "-m", "datasets4d.cli", *args], capture_output=True, text=True, timeout=timeout, env=env, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "datasets4d.cli", *args], capture_output=True, text=True, timeout=timeout, env=env, **kw
+    )
 
 
 def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
@@ -70,7 +72,7 @@ def shared_data() -> Path:
 @pytest.fixture(scope="module")
 def small_ds(tmp_path_factory) -> str:
     """A 3-episode synthetic dataset (H.264 RGB, exact depth and flow), written once per module."""
-    from datasets4d import ingest
+    from datasets4d.engine import ingest
 
     path = str(tmp_path_factory.mktemp("ds") / "small")
     ingest([SMALL_URI], path, progress=False)
@@ -84,7 +86,7 @@ NO_FLOW_URI = "synthetic://tabletop?episodes=2&frames=8&seed=3&size=32x24&gt=mas
 
 def ingested(tmp_path_factory, name: str, uri: str) -> str:
     """A dataset written once per test session (shared by the trainer test modules)."""
-    from datasets4d import ingest
+    from datasets4d.engine import ingest
 
     path = tmp_path_factory.getbasetemp() / f"trainers-{name}"
     if not (path / "dataset.json").exists():
@@ -109,7 +111,9 @@ def local_ray_cluster() -> Iterator:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="lance is not fork-safe")
         ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
-    assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:"), "the test cluster must listen on loopback only"
+    assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:"), (
+        "the test cluster must listen on loopback only"
+    )
     try:
         yield ray
     finally:

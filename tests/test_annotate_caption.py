@@ -6,7 +6,7 @@ import pytest
 
 import datasets4d as d4d
 from annotators.caption import CAPTION_BYTES, DEFAULT_PROMPT, decode_caption, encode_caption, parse_structured
-from datasets4d.annotate import annotate
+from datasets4d.engine.annotate import annotate
 
 URI = "synthetic://tabletop?episodes=2&frames=7&seed=41&size=96x64"
 
@@ -24,7 +24,10 @@ def test_caption_record_round_trip():
     assert buf.shape == (CAPTION_BYTES,) and decode_caption(buf) == rec
     long = decode_caption(encode_caption({"text": "ü" * 5000, "segment": [0, 1]}))
     assert long["segment"] == [0, 1] and len(long["text"].encode()) < CAPTION_BYTES
-    assert parse_structured('sure: {"action": "grasp", "objects": ["cup"]} done') == {"action": "grasp", "objects": ["cup"]}
+    assert parse_structured('sure: {"action": "grasp", "objects": ["cup"]} done') == {
+        "action": "grasp",
+        "objects": ["cup"],
+    }
     assert parse_structured("no json here") is None
 
 
@@ -33,7 +36,9 @@ def test_meta_captions_come_from_the_task(ds_path):
     assert len(rep.done) == 2
     ds = d4d.open_dataset(ds_path)
     for row in ds.episodes():
-        win = ds.read_window(row["episode"], "cam0", 0, row["num_frames"], ["caption.meta/caption"])["caption.meta/caption"]
+        win = ds.read_window(row["episode"], "cam0", 0, row["num_frames"], ["caption.meta/caption"])[
+            "caption.meta/caption"
+        ]
         recs = [decode_caption(b) for b in win]
         assert all(r == recs[0] for r in recs)
         assert recs[0] == {"text": row["task"], "source": "task", "segment": [0, row["num_frames"]]}
@@ -44,7 +49,9 @@ def test_vlm_captions_per_segment_with_a_tiny_qwen3_vl(ds_path, tmp_path):
     from annotators.models.random_init import qwen3_vl
 
     # a real Qwen3-VL architecture, tiny, random weights, tokenizer trained here: no download
-    weights = qwen3_vl(tmp_path / "tiny-qwen3-vl", corpus=[DEFAULT_PROMPT, "a gripper pushes the red cube", "user assistant"])
+    weights = qwen3_vl(
+        tmp_path / "tiny-qwen3-vl", corpus=[DEFAULT_PROMPT, "a gripper pushes the red cube", "user assistant"]
+    )
     params = {"weights": weights, "segment": 4, "frames": 4, "max_side": 64, "max_new_tokens": 8}
     rep = annotate(ds_path, ["caption.vlm"], params, progress=False, episodes=[0])[0]
     assert rep.done == [0] and not rep.failed, rep

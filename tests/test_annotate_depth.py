@@ -8,8 +8,8 @@ import pytest
 
 import datasets4d as d4d
 from annotators.depth import align_to_metric, depth_metrics, robust_fit
-from datasets4d.annotate import annotate
-from datasets4d.sources.base import EpisodeData, FrameData
+from datasets4d.engine.annotate import annotate
+from datasets4d.format.records import EpisodeData, FrameData
 
 MOTORCYCLE = {"f": 994.978, "cx": 311.193, "cy": 254.877, "doffs": 31.086, "baseline_m": 0.193001}
 
@@ -24,7 +24,7 @@ def test_sensor_depth_passes_through_with_holes(tmp_path):
     sensor, out = win["depth"], win[f"{rep.name}/depth"]
     keep = sensor <= 2.0
     assert np.abs(out[keep] - sensor[keep]).max() <= 0.0006  # depth16: +-0.5 mm
-    assert (out[~keep] == 0).all() and (~keep).any()         # out of range -> hole (0)
+    assert (out[~keep] == 0).all() and (~keep).any()  # out of range -> hole (0)
     from annotators.depth import SensorDepth
 
     d = np.array([[1.0, 1.0, 3.0], [1.0, np.nan, 1.0]], np.float32)
@@ -46,9 +46,20 @@ def motorcycle(shared_data, tmp_path_factory):
     ds = d4d.create_dataset(path, columns={"rgb": {"codec": "png"}})
     frame = FrameData(timestamp=0.0, rgb={"left": left, "right": right}, intrinsics={"left": K, "right": K})
     with ds.writer() as w:
-        w.add(EpisodeData(name="motorcycle", cameras=["left", "right"], frames=[frame], fps=1.0, source="test",
-                          source_uri=str(d), embodiment="robot",
-                          meta={"stereo": {"left": "left", "right": "right", "baseline_m": m["baseline_m"], "doffs_px": m["doffs"]}}))
+        w.add(
+            EpisodeData(
+                name="motorcycle",
+                cameras=["left", "right"],
+                frames=[frame],
+                fps=1.0,
+                source="test",
+                source_uri=str(d),
+                embodiment="robot",
+                meta={
+                    "stereo": {"left": "left", "right": "right", "baseline_m": m["baseline_m"], "doffs_px": m["doffs"]}
+                },
+            )
+        )
     return path, gt
 
 

@@ -13,19 +13,29 @@ import time
 import lance
 import numpy as np
 import pytest
+from conftest import run_d4d
 
 import datasets4d as d4d
 from annotators import base
 from annotators.flow import DisFlow
-from datasets4d.annotate import annotate, annotate_episode, plan
 from datasets4d.codecs import from_spec
-from datasets4d.format import SUMMARIES_TABLE
-
-from conftest import run_d4d
+from datasets4d.engine.annotate import annotate, annotate_episode, plan
+from datasets4d.format.schema import SUMMARIES_TABLE
 
 URI = "synthetic://tabletop?episodes=3&frames=6&seed=11&size=96x64&gt=flow,sceneflow"
-ALL = ["flow.dis", "flow.farneback", "flow.torch", "depth.sensor", "depth.stereo", "depth.mono", "sceneflow",
-       "pose.kissicp", "mask.dynamic", "caption.meta", "caption.vlm"]
+ALL = [
+    "flow.dis",
+    "flow.farneback",
+    "flow.torch",
+    "depth.sensor",
+    "depth.stereo",
+    "depth.mono",
+    "sceneflow",
+    "pose.kissicp",
+    "mask.dynamic",
+    "caption.meta",
+    "caption.vlm",
+]
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +104,8 @@ def test_run_provenance_summaries_noop_and_variants(ds_path):
     pin = ds.card["tables"][SUMMARIES_TABLE]
     rows = lance.dataset(ds.table_uri(SUMMARIES_TABLE), version=pin).to_table().to_pylist()
     assert sorted((r["episode"], r["annotation"]) for r in rows) == sorted(
-        (e, a) for e in range(3) for a in ("flow.dis@medium", "caption.meta"))
+        (e, a) for e in range(3) for a in ("flow.dis@medium", "caption.meta")
+    )
     assert json.loads(rows[0]["summary"])["kind"] in ("flow", "caption")
     # outputs decode with the documented conventions; the last frame has no flow
     win = ds.read_window(0, "cam0", 0, 6, ["flow.dis@medium/flow", "flow.dis@medium/valid", "flow.gt/flow"])
@@ -154,12 +165,14 @@ def test_failure_in_one_episode_is_recorded_and_the_run_goes_on(ds_path, monkeyp
 
 
 def test_needs_depth_on_a_dataset_without_depth_skips_with_a_message(tmp_path):
-    from datasets4d.sources.base import EpisodeData, FrameData
+    from datasets4d.format.records import EpisodeData, FrameData
 
     path = str(tmp_path / "nodepth")
     ds = d4d.create_dataset(path, columns={"rgb": {"codec": "jpeg"}})
     rng = np.random.default_rng(0)
-    frames = [FrameData(timestamp=i / 10, rgb={"cam0": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)}) for i in range(3)]
+    frames = [
+        FrameData(timestamp=i / 10, rgb={"cam0": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)}) for i in range(3)
+    ]
     with ds.writer() as w:
         w.add(EpisodeData(name="v", cameras=["cam0"], frames=frames, fps=10, source="test", source_uri="mem://v"))
     reps = annotate(path, ["depth.sensor", "pose.kissicp", "sceneflow", "caption.meta"], progress=False)
@@ -176,7 +189,10 @@ def test_needs_depth_on_a_dataset_without_depth_skips_with_a_message(tmp_path):
 def test_missing_weights_names_the_path_and_how(ds_path):
     res = run_d4d("annotate", ds_path, "--with", "flow.torch", "--param", "weights=/nowhere/raft.pth", "--no-progress")
     assert res.returncode == 1 and "Traceback" not in res.stderr
-    assert "d4d: error: flow.torch: weights not found at /nowhere/raft.pth; pass --param flow.torch.weights=PATH" in res.stderr
+    assert (
+        "d4d: error: flow.torch: weights not found at /nowhere/raft.pth; pass --param flow.torch.weights=PATH"
+        in res.stderr
+    )
     res = run_d4d("annotate", ds_path, "--with", "depth.mono", "--no-progress")
     assert "depth.mono: no weights given; pass --param depth.mono.weights=PATH" in res.stderr
     res = run_d4d("annotate", ds_path, "--with", "flow.dis", "--param", "preset", "--no-progress")
@@ -186,8 +202,20 @@ def test_missing_weights_names_the_path_and_how(ds_path):
 def test_sigkill_mid_run_then_resume_without_redoing(tmp_path):
     path = str(tmp_path / "kill")
     d4d.ingest(["synthetic://tabletop?episodes=8&frames=6&seed=5&size=96x64"], path, progress=False)
-    cmd = [sys.executable, "-m", "datasets4d.cli", "annotate", path, "--with", "flow.farneback", "--commit-every", "1",
-           "--no-progress", "--param", "winsize=31"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "datasets4d.cli",
+        "annotate",
+        path,
+        "--with",
+        "flow.farneback",
+        "--commit-every",
+        "1",
+        "--no-progress",
+        "--param",
+        "winsize=31",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     name = "flow.farneback@winsize=31"
     deadline = time.monotonic() + 120
@@ -209,6 +237,11 @@ def test_sigkill_mid_run_then_resume_without_redoing(tmp_path):
     assert rep["already"] == len(committed) and sorted(rep["done"]) == sorted(set(range(8)) - committed)
     ds = d4d.open_dataset(path)
     assert ds.annotated_episodes(name) == set(range(8))
-    redone = [e for h in ds.card["history"] if h["commit"] > commit_at_kill and h.get("annotation") == name for e in h["episodes"]]
+    redone = [
+        e
+        for h in ds.card["history"]
+        if h["commit"] > commit_at_kill and h.get("annotation") == name
+        for e in h["episodes"]
+    ]
     assert not set(redone) & committed
     assert d4d.verify(path, full=True).ok

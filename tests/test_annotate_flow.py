@@ -8,7 +8,7 @@ import pytest
 
 import datasets4d as d4d
 from annotators.flow import DisFlow, FarnebackFlow, aepe
-from datasets4d.annotate import annotate
+from datasets4d.engine.annotate import annotate
 
 URI = "synthetic://tabletop?episodes=2&frames=6&seed=21&size=160x120&gt=flow"
 
@@ -65,8 +65,10 @@ def test_validity_mask_agrees_with_the_exact_occlusion_mask(flow_ds):
         valid = win["flow.dis@medium/valid"][:-1].astype(bool)
         agree = (gt_valid == valid).mean()
         precision = gt_valid[valid].mean()  # a pixel marked valid has a true correspondence
-        print(f"episode {e}: mask agreement {agree:.3f}, P(GT valid | valid) {precision:.3f}, "
-              f"occluded caught {(~valid[~gt_valid]).mean():.2f}")
+        print(
+            f"episode {e}: mask agreement {agree:.3f}, P(GT valid | valid) {precision:.3f}, "
+            f"occluded caught {(~valid[~gt_valid]).mean():.2f}"
+        )
         assert agree >= 0.95 and precision >= 0.98
         err, _ = aepe(win["flow.dis@medium/flow"][:-1], win["flow.gt/flow"][:-1])
         assert err < 0.5
@@ -78,8 +80,13 @@ def test_flow_torch_random_raft_through_the_engine(flow_ds, tmp_path):
 
     weights = tmp_path / "raft_small_random.pth"
     raft(weights)  # torchvision's RAFT-small architecture, random weights, saved as a state dict
-    rep = annotate(flow_ds, ["flow.torch"], {"weights": str(weights), "iters": 2, "pairs_per_batch": 3, "fb_check": "false"},
-                   progress=False, episodes=[0])[0]
+    rep = annotate(
+        flow_ds,
+        ["flow.torch"],
+        {"weights": str(weights), "iters": 2, "pairs_per_batch": 3, "fb_check": "false"},
+        progress=False,
+        episodes=[0],
+    )[0]
     assert rep.name == "flow.torch@raft_small-fb_check=False-iters=2-pairs_per_batch=3" and rep.done == [0], rep
     ds = d4d.open_dataset(flow_ds)
     prov = ds.annotations()[rep.name]["provenance"]

@@ -37,9 +37,13 @@ def test_verify_exit_codes(small_ds, tmp_path):
 
 def test_bad_input_gives_one_line_errors(tmp_path, small_ds):
     one_line_error(run_d4d("ingest", "ftp://host/x.mp4", "--into", str(tmp_path / "a")), "ftp://")
-    one_line_error(run_d4d("ingest", str(tmp_path / "missing.mp4"), "--into", str(tmp_path / "a")), "missing.mp4", "no such file")
+    one_line_error(
+        run_d4d("ingest", str(tmp_path / "missing.mp4"), "--into", str(tmp_path / "a")), "missing.mp4", "no such file"
+    )
     one_line_error(run_d4d("info", str(tmp_path / "nothing")), "does not exist")
-    one_line_error(run_d4d("ingest", "synthetic://tabletop?episodes=x", "--into", str(tmp_path / "a")), "must be numbers")
+    one_line_error(
+        run_d4d("ingest", "synthetic://tabletop?episodes=x", "--into", str(tmp_path / "a")), "must be numbers"
+    )
     one_line_error(run_d4d("ingest", SMALL_URI, "--into", small_ds, "--rgb-codec", "jpeg"), "existing dataset stores")
     assert not (tmp_path / "a").exists()  # nothing is created for input that cannot be read
 
@@ -47,9 +51,16 @@ def test_bad_input_gives_one_line_errors(tmp_path, small_ds):
 def test_second_writer_racing_the_first(tmp_path):
     path = str(tmp_path / "ds")
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time, datasets4d as d\nds = d.create_dataset(sys.argv[1])\n"
-         "with ds.writer(purpose='holder'):\n    print('locked', flush=True); time.sleep(60)", path],
-        stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time, datasets4d as d\nds = d.create_dataset(sys.argv[1])\n"
+            "with ds.writer(purpose='holder'):\n    print('locked', flush=True); time.sleep(60)",
+            path,
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         proc = run_d4d("ingest", SMALL_URI, "--into", path)

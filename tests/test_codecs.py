@@ -42,7 +42,9 @@ def frames() -> np.ndarray:
     """The 20 real JPEG frames of sam2_bedroom, resized to 640x480 RGB."""
     paths = sorted((DATA / "video" / "sam2_bedroom" / "bedroom_frames").glob("*.jpg"))
     assert len(paths) == 20
-    out = [cv2.resize(cv2.imread(str(p), cv2.IMREAD_COLOR_RGB), (640, 480), interpolation=cv2.INTER_AREA) for p in paths]
+    out = [
+        cv2.resize(cv2.imread(str(p), cv2.IMREAD_COLOR_RGB), (640, 480), interpolation=cv2.INTER_AREA) for p in paths
+    ]
     return np.stack(out)
 
 
@@ -142,7 +144,9 @@ def test_png_lossless(frames):
         assert out.dtype == arr.dtype and out.shape == arr.shape
         np.testing.assert_array_equal(out, arr)
     # the file really is RGB in RGB order (OpenCV reads it back as BGR)
-    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(codec.encode(frames[0]), np.uint8), -1)[..., ::-1], frames[0])
+    np.testing.assert_array_equal(
+        cv2.imdecode(np.frombuffer(codec.encode(frames[0]), np.uint8), -1)[..., ::-1], frames[0]
+    )
 
 
 @pytest.mark.parametrize("codec", [JpegCodec(), PngCodec()], ids=lambda c: c.name)
@@ -263,7 +267,9 @@ def test_flow16_synthetic_nan_clip_and_mask():
 @pytest.mark.parametrize("compress", [False, True])
 def test_raw_exact(dtype, compress):
     rng = np.random.default_rng(1)
-    arr = (rng.normal(0, 1000, (5, 7, 3)) if dtype.startswith("float") else rng.integers(0, 200, (5, 7, 3))).astype(dtype)
+    arr = (rng.normal(0, 1000, (5, 7, 3)) if dtype.startswith("float") else rng.integers(0, 200, (5, 7, 3))).astype(
+        dtype
+    )
     codec = RawCodec(dtype, compress=compress)
     out = codec.decode(codec.encode(arr))
     assert codec.max_error == 0.0 and out.dtype == np.dtype(dtype) and out.flags.writeable

@@ -17,7 +17,7 @@ WRITER = r"""
 import os, signal, sys
 import lance
 import datasets4d as d4d
-from datasets4d.sources.synthetic import SyntheticSource
+from datasets4d.sources.synthetic.source import SyntheticSource
 
 path, seed, kill_after = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 if kill_after:  # die inside a commit: after the k-th table commit, before the card is replaced
@@ -49,7 +49,9 @@ def test_sigkill_at_random_moments_keeps_last_commit(tmp_path):
     for trial in range(24):
         # even trials: a kill at a random time; odd trials: a kill inside a commit (between table commits)
         kill_after = 0 if trial % 2 == 0 else rng.randint(1, 8)
-        proc = subprocess.Popen([sys.executable, "-c", WRITER, path, str(trial), str(kill_after)], stdout=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", WRITER, path, str(trial), str(kill_after)], stdout=subprocess.PIPE, text=True
+        )
         assert proc.stdout.readline().strip() == "ready"
         if not kill_after:
             time.sleep(rng.uniform(0.0, 2.0))

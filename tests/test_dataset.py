@@ -6,13 +6,12 @@ import json
 
 import numpy as np
 import pytest
+from conftest import SMALL_URI
 
 import datasets4d as d4d
 from datasets4d.errors import DatasetNotFound, FormatVersionError, SchemaMismatch, WindowError, WriterBusy
-from datasets4d.sources.synthetic import SyntheticSource
-from datasets4d.sources.tabletop import render_episode
-
-from conftest import SMALL_URI
+from datasets4d.sources.synthetic.source import SyntheticSource
+from datasets4d.sources.synthetic.tabletop import render_episode
 
 
 def test_window_matches_source(small_ds):
@@ -20,7 +19,9 @@ def test_window_matches_source(small_ds):
     assert len(ds.episodes()) == 3 and ds.num_frames == 60
     ep = render_episode(1000 * 1 + 1, num_frames=20, width=96, height=64, fps=10.0)
     frames = list(ep.frames)
-    win = ds.read_window(1, "cam0", 5, 8, ["rgb", "depth", "intrinsics", "pose", "state", "action", "timestamp", "flow.gt/flow"])
+    win = ds.read_window(
+        1, "cam0", 5, 8, ["rgb", "depth", "intrinsics", "pose", "state", "action", "timestamp", "flow.gt/flow"]
+    )
     assert win["rgb"].shape == (8, 64, 96, 3) and win["rgb"].dtype == np.uint8
     truth_rgb = np.stack([f.rgb for f in frames[5:13]]).astype(float)
     psnr = 10 * np.log10(255**2 / np.mean((win["rgb"] - truth_rgb) ** 2))
@@ -127,7 +128,9 @@ def test_failed_episode_leaves_nothing(tmp_path):
     good = next(SyntheticSource("synthetic://tabletop?episodes=1&frames=10&size=64x48").episodes())
 
     def broken():
-        for i, f in enumerate(next(SyntheticSource("synthetic://tabletop?episodes=1&frames=10&seed=3&size=64x48").episodes()).frames):
+        for i, f in enumerate(
+            next(SyntheticSource("synthetic://tabletop?episodes=1&frames=10&seed=3&size=64x48").episodes()).frames
+        ):
             if i == 7:
                 raise d4d.D4DError("boom at frame 7")
             yield f
@@ -148,7 +151,7 @@ def test_failed_episode_leaves_nothing(tmp_path):
 @pytest.mark.parametrize("codec", ["jpeg", "png"])
 def test_threaded_encoding_writes_what_inline_encoding_writes(tmp_path, monkeypatch, codec):
     """Frames encoded on the writer's threads are the bytes, in the order, that inline encoding writes."""
-    import datasets4d.writer as writer
+    import datasets4d.core.writer as writer
 
     uri = "synthetic://tabletop?episodes=2&frames=12&seed=5&size=96x64"
     tables = []
@@ -162,7 +165,7 @@ def test_threaded_encoding_writes_what_inline_encoding_writes(tmp_path, monkeypa
 
 
 def test_an_encode_error_on_a_thread_drops_the_episode_whole(tmp_path, monkeypatch):
-    import datasets4d.writer as writer
+    import datasets4d.core.writer as writer
 
     monkeypatch.setattr(writer, "ENCODE_THREADS", 2)
     path = str(tmp_path / "ds")
@@ -186,7 +189,7 @@ def test_an_encode_error_on_a_thread_drops_the_episode_whole(tmp_path, monkeypat
 
 
 def test_a_lock_is_published_whole_and_never_taken_twice(tmp_path):
-    from datasets4d import storage
+    from datasets4d.format import storage
 
     path = str(tmp_path / "x.lock")
     storage._create_whole(path, '{"pid": 1}')
@@ -198,7 +201,7 @@ def test_a_lock_is_published_whole_and_never_taken_twice(tmp_path):
 def test_a_lock_on_a_filesystem_without_hard_links_falls_back_to_an_exclusive_create(tmp_path, monkeypatch):
     import errno
 
-    from datasets4d import storage
+    from datasets4d.format import storage
 
     def no_links(src, dst):
         raise OSError(errno.EPERM, "Operation not permitted")

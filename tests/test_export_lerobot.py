@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import exported_with_cli, run_d4d
+
 from datasets4d import open_dataset
 
 URI = "synthetic://tabletop?episodes=3&frames=12&seed=7&size=96x64&gt=flow"
@@ -15,7 +15,7 @@ URI = "synthetic://tabletop?episodes=3&frames=12&seed=7&size=96x64&gt=flow"
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    from datasets4d import ingest
+    from datasets4d.engine import ingest
 
     root = tmp_path_factory.mktemp("lerobot")
     ds = str(root / "ds")
@@ -26,7 +26,7 @@ def exported(tmp_path_factory):
 def test_lerobot_loads_identical_values(exported, monkeypatch, tmp_path):
     ds_path, out = exported
     monkeypatch.setenv("HF_DATASETS_CACHE", str(tmp_path / "hf-cache"))
-    from datasets4d.lerobot_compat import import_lerobot_dataset
+    from datasets4d.util.compat import import_lerobot_dataset
 
     LeRobotDataset = import_lerobot_dataset()
     lr = LeRobotDataset("datasets4d/export-test", root=out)
@@ -47,8 +47,11 @@ def test_lerobot_loads_identical_values(exported, monkeypatch, tmp_path):
             assert item["task"] == next(r["task"] for r in ds.episodes() if r["episode"] == e)
             index += 1
     stats = lr.meta.stats
-    np.testing.assert_allclose(stats["observation.state"]["mean"], np.concatenate(
-        [ds.read_window(e, "cam0", 0, None, ["state"])["state"] for e in ds.episode_ids()]).mean(0), rtol=1e-6)
+    np.testing.assert_allclose(
+        stats["observation.state"]["mean"],
+        np.concatenate([ds.read_window(e, "cam0", 0, None, ["state"])["state"] for e in ds.episode_ids()]).mean(0),
+        rtol=1e-6,
+    )
     assert stats["observation.images.cam0"]["mean"].shape == (3, 1, 1)
 
 

@@ -9,15 +9,17 @@ from collections import defaultdict
 import cv2
 import numpy as np
 import pytest
-
 from conftest import exported_with_cli, run_d4d
+
 from datasets4d import open_dataset
 from datasets4d.codecs import from_spec
 
 
 @pytest.fixture(scope="module")
 def exported(small_ds, tmp_path_factory):
-    return small_ds, exported_with_cli(small_ds, "webdataset", tmp_path_factory.mktemp("wds") / "shards", "--shard-size", "25")
+    return small_ds, exported_with_cli(
+        small_ds, "webdataset", tmp_path_factory.mktemp("wds") / "shards", "--shard-size", "25"
+    )
 
 
 def _samples(out):
@@ -44,7 +46,9 @@ def test_shards_hold_every_frame_with_its_values(exported):
     assert len(order) == 60 and order[0] == "e000000-cam0-f000000"
     flow16 = from_spec({"codec": "flow16"})
     for e in ds.episode_ids():
-        want = ds.read_window(e, "cam0", 0, None, ["rgb", "depth", "state", "action", "pose", "intrinsics", "flow.gt/flow"])
+        want = ds.read_window(
+            e, "cam0", 0, None, ["rgb", "depth", "state", "action", "pose", "intrinsics", "flow.gt/flow"]
+        )
         for t in (0, 7, 19):
             s = samples[f"e{e:06d}-cam0-f{t:06d}"]
             assert set(s) == {"rgb.jpg", "depth.png", "flow.png", "json"}
@@ -53,7 +57,9 @@ def test_shards_hold_every_frame_with_its_values(exported):
             depth_mm = cv2.imdecode(np.frombuffer(s["depth.png"], np.uint8), cv2.IMREAD_UNCHANGED)
             assert depth_mm.dtype == np.uint16
             np.testing.assert_allclose(depth_mm / 1000.0, want["depth"][t], atol=0.0006)
-            np.testing.assert_allclose(flow16.decode(s["flow.png"]), want["flow.gt/flow"][t], atol=1 / 64, equal_nan=True)
+            np.testing.assert_allclose(
+                flow16.decode(s["flow.png"]), want["flow.gt/flow"][t], atol=1 / 64, equal_nan=True
+            )
             meta = json.loads(s["json"])
             assert meta["episode"] == e and meta["frame"] == t and meta["camera"] == "cam0"
             np.testing.assert_array_equal(np.float32(meta["state"]), want["state"][t])

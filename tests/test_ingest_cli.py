@@ -8,15 +8,14 @@ import shutil
 from pathlib import Path
 
 import pytest
+from conftest import run_d4d
 
 import datasets4d as d4d
 from datasets4d.errors import SourceError, UnknownScheme
 from datasets4d.sources.base import resolve_source
-from datasets4d.sources.images import ImagesSource
+from datasets4d.sources.images.source import ImagesSource
 from datasets4d.sources.lerobot import LeRobotSource
-from datasets4d.sources.video import VideoSource
-
-from conftest import run_d4d
+from datasets4d.sources.video.source import VideoSource
 
 BEDROOM = Path("video/sam2_bedroom/bedroom.mp4")
 SLAMBOOK = Path("rgbd/slambook2_rgbd_5frames")
@@ -59,8 +58,21 @@ def test_cli_ingests_several_kinds_with_provenance(shared_data, tmp_path):
     ds = str(tmp_path / "ds")
     video = tmp_path / "bedroom.mp4"
     shutil.copy(shared_data / BEDROOM, video)
-    args = ["ingest", str(video), str(shared_data / SLAMBOOK), str(shared_data / NOVIDEO), "--into", ds,
-            "--intrinsics", "518,519,325.5,253.5", "--clip-seconds", "4", "--rgb-codec", "jpeg", "--json"]
+    args = [
+        "ingest",
+        str(video),
+        str(shared_data / SLAMBOOK),
+        str(shared_data / NOVIDEO),
+        "--into",
+        ds,
+        "--intrinsics",
+        "518,519,325.5,253.5",
+        "--clip-seconds",
+        "4",
+        "--rgb-codec",
+        "jpeg",
+        "--json",
+    ]
     p = run_d4d(*args)
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
@@ -80,7 +92,10 @@ def test_cli_ingests_several_kinds_with_provenance(shared_data, tmp_path):
     img = by_source["images"][0]
     assert json.loads(img["meta"])["cameras"] == {"cam0": "color"} and img["has_depth"] and img["has_pose"]
     lr = by_source["lerobot"][0]
-    assert lr["source_uri"].endswith("so101_v30_novideo#episode=0") and json.loads(lr["meta"])["lerobot"]["episode_index"] == 0
+    assert (
+        lr["source_uri"].endswith("so101_v30_novideo#episode=0")
+        and json.loads(lr["meta"])["lerobot"]["episode_index"] == 0
+    )
     # the same inputs again: a no-op, unless --force
     again = json.loads(run_d4d(*args).stdout)
     assert again["added_episodes"] == 0 and again["skipped_duplicates"] == 7
@@ -91,11 +106,23 @@ def test_cli_ingests_several_kinds_with_provenance(shared_data, tmp_path):
 
 def test_cli_generic_option_and_bad_option(shared_data, tmp_path):
     ds = str(tmp_path / "ds")
-    p = run_d4d("ingest", str(shared_data / SLAMBOOK), "--into", ds, "--option", "fps=5", "--option", "embodiment=robot", "--json")
+    p = run_d4d(
+        "ingest",
+        str(shared_data / SLAMBOOK),
+        "--into",
+        ds,
+        "--option",
+        "fps=5",
+        "--option",
+        "embodiment=robot",
+        "--json",
+    )
     assert p.returncode == 0, p.stderr
     e = d4d.open_dataset(ds).episodes()[0]
     assert e["fps"] == 5.0 and e["embodiment"] == "robot"
     bad = run_d4d("ingest", str(shared_data / SLAMBOOK), "--into", ds, "--intrinsics", "1,2,3")
-    assert bad.returncode == 1 and "d4d: error: --intrinsics: expected 4" in bad.stderr and "Traceback" not in bad.stderr
+    assert (
+        bad.returncode == 1 and "d4d: error: --intrinsics: expected 4" in bad.stderr and "Traceback" not in bad.stderr
+    )
     bad = run_d4d("ingest", str(shared_data / SLAMBOOK), "--into", ds, "--option", "fps")
     assert bad.returncode == 1 and "expected KEY=VALUE" in bad.stderr

@@ -13,9 +13,18 @@ import pytest
 import torch
 
 import datasets4d as d4d
-from datasets4d.sources.base import EpisodeData, FrameData
-from loaders import (CenterCrop, ClipDataset, ClipLengthError, ClipLoader, ClipMapDataset, LoaderError, ModalityError,
-                     Resize, ResumeError)
+from datasets4d.format.records import EpisodeData, FrameData
+from loaders import (
+    CenterCrop,
+    ClipDataset,
+    ClipLengthError,
+    ClipLoader,
+    ClipMapDataset,
+    LoaderError,
+    ModalityError,
+    Resize,
+    ResumeError,
+)
 
 GT_URI = "synthetic://tabletop?episodes=3&frames=20&seed=2&size=64x48&gt=flow,sceneflow"
 
@@ -35,10 +44,27 @@ def write_plain(path: str, groups: dict[str, list[int]], size=(16, 12), codec="j
         e = 0
         for emb, lengths in groups.items():
             for n in lengths:
-                frames = (FrameData(timestamp=t / 10, rgb={"cam0": np.full((h, w, 3), (e * 16 + t) % 256, np.uint8)},
-                                    state=np.array([e, t], np.float32), action=np.array([e, t, 1], np.float32)) for t in range(n))
-                wr.add(EpisodeData(name=f"e{e}", cameras=["cam0"], frames=frames, fps=10, source=emb, source_uri=f"mem://{e}",
-                                   embodiment=emb, task=f"task {e}"))
+                frames = (
+                    FrameData(
+                        timestamp=t / 10,
+                        rgb={"cam0": np.full((h, w, 3), (e * 16 + t) % 256, np.uint8)},
+                        state=np.array([e, t], np.float32),
+                        action=np.array([e, t, 1], np.float32),
+                    )
+                    for t in range(n)
+                )
+                wr.add(
+                    EpisodeData(
+                        name=f"e{e}",
+                        cameras=["cam0"],
+                        frames=frames,
+                        fps=10,
+                        source=emb,
+                        source_uri=f"mem://{e}",
+                        embodiment=emb,
+                        task=f"task {e}",
+                    )
+                )
                 e += 1
     return path
 
@@ -53,7 +79,9 @@ def positions(ds_iter) -> list[int]:
 
 
 def test_batches_match_read_window(gt_ds):
-    ds = ClipDataset(gt_ds, modalities=("rgb", "depth", "flow", "state", "action", "caption"), clip_len=4, batch_size=5, seed=3)
+    ds = ClipDataset(
+        gt_ds, modalities=("rgb", "depth", "flow", "state", "action", "caption"), clip_len=4, batch_size=5, seed=3
+    )
     ref = d4d.open_dataset(gt_ds)
     b = next(iter(ds))
     assert b["rgb"].shape == (5, 4, 3, 48, 64) and b["rgb"].dtype == torch.uint8
@@ -69,7 +97,9 @@ def test_batches_match_read_window(gt_ds):
         flow = w["flow.gt/flow"][:3]
         assert np.array_equal(b["flow_valid"][i, :, 0].numpy(), np.isfinite(flow).all(-1))
         assert np.allclose(b["flow"][i].permute(0, 2, 3, 1).numpy(), np.nan_to_num(flow))
-        assert np.allclose(b["intrinsics"][i].numpy(), w["intrinsics"]) and np.allclose(b["state"][i].numpy(), w["state"])
+        assert np.allclose(b["intrinsics"][i].numpy(), w["intrinsics"]) and np.allclose(
+            b["state"][i].numpy(), w["state"]
+        )
         assert b["caption"][i] == tasks[e]
 
 
@@ -154,11 +184,21 @@ def test_state_dict_of_another_dataset_or_sampler_is_refused(plain_ds, gt_ds):
         ClipDataset(gt_ds, modalities=("rgb",), clip_len=2, batch_size=2, state_dict=state)
     with pytest.raises(ResumeError):
         ClipDataset(plain_ds, modalities=("rgb",), clip_len=3, batch_size=2, state_dict=state)
-    ClipDataset(plain_ds, modalities=("rgb", "state"), clip_len=2, batch_size=5, state_dict=state)  # modalities/batch may change
+    ClipDataset(
+        plain_ds, modalities=("rgb", "state"), clip_len=2, batch_size=5, state_dict=state
+    )  # modalities/batch may change
 
 
 def test_mixing_meets_the_ratios_over_an_epoch(plain_ds):
-    ds = ClipDataset(plain_ds, modalities=("state",), clip_len=2, batch_size=7, seed=2, mix={"robot": 0.7, "human": 0.3}, epoch_size=200)
+    ds = ClipDataset(
+        plain_ds,
+        modalities=("state",),
+        clip_len=2,
+        batch_size=7,
+        seed=2,
+        mix={"robot": 0.7, "human": 0.3},
+        epoch_size=200,
+    )
     groups = [g for b in ds for g in b["group"]]
     assert len(groups) == 200 and groups.count("robot") == 140 and groups.count("human") == 60
     first = groups[:100]
@@ -166,8 +206,14 @@ def test_mixing_meets_the_ratios_over_an_epoch(plain_ds):
 
 
 def test_action_chunks_and_delta_timestamps_pad_at_episode_edges(plain_ds):
-    ds = ClipMapDataset(plain_ds, modalities=("state",), clip_len=1, chunk=4,
-                        delta_timestamps={"state": [-0.2, -0.1, 0.0]}, episodes=[3])  # 6 frames
+    ds = ClipMapDataset(
+        plain_ds,
+        modalities=("state",),
+        clip_len=1,
+        chunk=4,
+        delta_timestamps={"state": [-0.2, -0.1, 0.0]},
+        episodes=[3],
+    )  # 6 frames
     assert len(ds) == 6
     first, last = ds[0], ds[5]
     assert first["state_is_pad"].tolist() == [True, True, False]
@@ -181,7 +227,9 @@ def test_action_chunks_and_delta_timestamps_pad_at_episode_edges(plain_ds):
 def test_resize_and_crop_keep_intrinsics_consistent(gt_ds):
     """A 3D point projects to the same place in the transformed image as the transformed pixel of its projection."""
     plain = ClipMapDataset(gt_ds, modalities=("rgb", "depth"), clip_len=2)
-    tr = ClipMapDataset(gt_ds, modalities=("rgb", "depth"), clip_len=2, transforms=[Resize(96, 128), CenterCrop(80, 100)])
+    tr = ClipMapDataset(
+        gt_ds, modalities=("rgb", "depth"), clip_len=2, transforms=[Resize(96, 128), CenterCrop(80, 100)]
+    )
     a, b = plain[3], tr[3]
     assert b["rgb"].shape == (2, 3, 80, 100) and b["depth"].shape == (2, 1, 80, 100)
     K0, K1 = a["intrinsics"][0].double().numpy(), b["intrinsics"][0].double().numpy()
@@ -194,15 +242,18 @@ def test_resize_and_crop_keep_intrinsics_consistent(gt_ds):
     assert set(np.unique(b["depth"].numpy())) <= set(np.unique(a["depth"].numpy()))
 
 
-@pytest.mark.parametrize("kwargs, error, match", [
-    ({"modalities": ("rgb", "depth")}, ModalityError, "depth asked for"),
-    ({"modalities": ("rgb", "flow")}, ModalityError, "no flow annotation"),
-    ({"modalities": ("rgb", "lidar")}, ModalityError, "unknown modality"),
-    ({"modalities": ("rgb", "mask.gt/dynamic")}, ModalityError, "no annotation column"),
-    ({"clip_len": 40}, ClipLengthError, "longer than every episode"),
-    ({"cameras": ["wrist"]}, ModalityError, "no camera"),
-    ({"mix": {"robot": 1, "alien": 1}}, LoaderError, "no clips"),
-])
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        ({"modalities": ("rgb", "depth")}, ModalityError, "depth asked for"),
+        ({"modalities": ("rgb", "flow")}, ModalityError, "no flow annotation"),
+        ({"modalities": ("rgb", "lidar")}, ModalityError, "unknown modality"),
+        ({"modalities": ("rgb", "mask.gt/dynamic")}, ModalityError, "no annotation column"),
+        ({"clip_len": 40}, ClipLengthError, "longer than every episode"),
+        ({"cameras": ["wrist"]}, ModalityError, "no camera"),
+        ({"mix": {"robot": 1, "alien": 1}}, LoaderError, "no clips"),
+    ],
+)
 def test_bad_requests_fail_at_construction(plain_ds, kwargs, error, match):
     kwargs = {"modalities": ("rgb",), **kwargs}
     with pytest.raises(error, match=match):
@@ -232,7 +283,9 @@ WORKER_SCRIPT = textwrap.dedent("""
 def test_two_workers_under_fork_give_the_same_batches(gt_ds):
     """Real DataLoader workers forked from a process that has not opened Lance: same batches as no workers."""
     env = {**os.environ, "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
-    out = subprocess.run([sys.executable, "-c", WORKER_SCRIPT, gt_ds], capture_output=True, text=True, timeout=300, env=env)
+    out = subprocess.run(
+        [sys.executable, "-c", WORKER_SCRIPT, gt_ds], capture_output=True, text=True, timeout=300, env=env
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["0"] == res["2"] and len(res["0"]) == 17  # 3 x 17 clips, last batch of 2

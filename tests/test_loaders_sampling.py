@@ -30,7 +30,16 @@ def test_permutation_depends_on_key_only():
 def _episodes(lengths, cams=("cam0",)):
     out, row = [], 0
     for e, n in enumerate(lengths):
-        out.append({"episode": e, "cameras": list(cams), "num_frames": n, "row_offset": row, "widths": [8] * len(cams), "heights": [6] * len(cams)})
+        out.append(
+            {
+                "episode": e,
+                "cameras": list(cams),
+                "num_frames": n,
+                "row_offset": row,
+                "widths": [8] * len(cams),
+                "heights": [6] * len(cams),
+            }
+        )
         row += n * len(cams)
     return out
 
@@ -57,12 +66,19 @@ def test_ranks_times_workers_cover_the_epoch_exactly_once(drop_last):
     total, batch = 103, 4
     for world in (1, 2, 3):
         for workers in (1, 2, 3):
-            seen = [p for r in range(world) for w in range(workers)
-                    for lo, hi in worker_batches(total, 0, r, world, w, workers, batch, drop_last) for p in range(lo, hi)]
+            seen = [
+                p
+                for r in range(world)
+                for w in range(workers)
+                for lo, hi in worker_batches(total, 0, r, world, w, workers, batch, drop_last)
+                for p in range(lo, hi)
+            ]
             expected = (total // (world * batch)) * world * batch if drop_last else total
             assert sorted(seen) == list(range(expected))
             for r in range(world):
-                assert num_rank_batches(total, 0, r, world, batch, drop_last) == len(list(rank_batches(total, 0, r, world, batch, drop_last)))
+                assert num_rank_batches(total, 0, r, world, batch, drop_last) == len(
+                    list(rank_batches(total, 0, r, world, batch, drop_last))
+                )
 
 
 def test_worker_split_keeps_the_rank_order():

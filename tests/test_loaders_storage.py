@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import datasets4d as d4d
-from datasets4d.sources.base import EpisodeData, FrameData
+from datasets4d.format.records import EpisodeData, FrameData
 from loaders import ClipDataset, StorageError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,7 +35,9 @@ def s3_server():
     if exe is None:
         pytest.skip("moto[server] not installed (pip install -e '.[dev]')")
     port = free_port()
-    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     endpoint = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -46,8 +48,9 @@ def s3_server():
             time.sleep(0.1)
     import boto3
 
-    boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="test", aws_secret_access_key="test",
-                 region_name="us-east-1").create_bucket(Bucket="d4d")
+    boto3.client(
+        "s3", endpoint_url=endpoint, aws_access_key_id="test", aws_secret_access_key="test", region_name="us-east-1"
+    ).create_bucket(Bucket="d4d")
     yield endpoint
     proc.terminate()
     proc.wait(10)
@@ -55,7 +58,12 @@ def s3_server():
 
 @pytest.fixture
 def s3_env(s3_server, monkeypatch):
-    for k, v in {"AWS_ENDPOINT_URL": s3_server, "AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_REGION": "us-east-1"}.items():
+    for k, v in {
+        "AWS_ENDPOINT_URL": s3_server,
+        "AWS_ACCESS_KEY_ID": "test",
+        "AWS_SECRET_ACCESS_KEY": "test",
+        "AWS_REGION": "us-east-1",
+    }.items():
         monkeypatch.setenv(k, v)
     return s3_server
 
@@ -87,9 +95,24 @@ def write_many_frames(path: str, frames: int, per_episode: int = 500) -> str:
     patterns = [np.random.default_rng(i).integers(0, 255, (24, 32, 3), dtype=np.uint8) for i in range(4)]
     with ds.writer(flush_bytes=8 << 20) as w:
         for e in range(frames // per_episode):
-            w.add(EpisodeData(name=f"e{e}", cameras=["cam0"], fps=30, source="bench", source_uri=f"mem://{e}",
-                              frames=(FrameData(timestamp=t / 30, rgb={"cam0": patterns[t % 4]}, state=np.zeros(6, np.float32),
-                                                action=np.zeros(6, np.float32)) for t in range(per_episode))))
+            w.add(
+                EpisodeData(
+                    name=f"e{e}",
+                    cameras=["cam0"],
+                    fps=30,
+                    source="bench",
+                    source_uri=f"mem://{e}",
+                    frames=(
+                        FrameData(
+                            timestamp=t / 30,
+                            rgb={"cam0": patterns[t % 4]},
+                            state=np.zeros(6, np.float32),
+                            action=np.zeros(6, np.float32),
+                        )
+                        for t in range(per_episode)
+                    ),
+                )
+            )
     return path
 
 
@@ -107,8 +130,13 @@ PEAK_SCRIPT = textwrap.dedent("""
 
 
 def peak_rss_mb(path: str) -> tuple[int, float]:
-    out = subprocess.run([sys.executable, "-c", PEAK_SCRIPT, path], capture_output=True, text=True, timeout=600,
-                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    out = subprocess.run(
+        [sys.executable, "-c", PEAK_SCRIPT, path],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     return res["epoch"], res["peak_kb"] / 1024

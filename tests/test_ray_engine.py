@@ -10,9 +10,16 @@ import numpy as np
 import pytest
 
 import datasets4d as d4d
-from datasets4d.annotate import annotate
-from datasets4d.engines.ray_engine import Resources, annotate_ray, pool_size, stage_resources, task_memory_peak, task_memory_start
-from datasets4d.engines.ray_ingest import ingest_ray
+from datasets4d.engine.annotate import annotate
+from datasets4d.engine.ray_annotate import (
+    Resources,
+    annotate_ray,
+    pool_size,
+    stage_resources,
+    task_memory_peak,
+    task_memory_start,
+)
+from datasets4d.engine.ray_ingest import ingest_ray
 
 SYNTH = "synthetic://tabletop?episodes=3&frames=12&seed=21&size=96x64&gt=flow,mask"
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -41,7 +48,9 @@ def test_annotate_on_ray_writes_the_same_columns_as_local(ray_cluster, tmp_path)
         ta, tb = annotation_rows(a, name), annotation_rows(b, name)
         assert ta.num_rows == 36 and ta.equals(tb), name  # bit-identical blobs (flow16, png, raw)
         ea, eb = a.annotations()[name], b.annotations()[name]
-        assert ea["columns"] == eb["columns"] and ea["provenance"].get("param_hash") == eb["provenance"].get("param_hash")
+        assert ea["columns"] == eb["columns"] and ea["provenance"].get("param_hash") == eb["provenance"].get(
+            "param_hash"
+        )
     assert b.annotations()["flow.dis@medium"]["provenance"]["engine"] == "ray"
     ta = a._open_table("summaries", a.card["tables"]["summaries"]).to_table()  # the same statistics per episode
     tb = b._open_table("summaries", b.card["tables"]["summaries"]).to_table()
@@ -53,12 +62,17 @@ def test_annotate_on_ray_writes_the_same_columns_as_local(ray_cluster, tmp_path)
 
 
 def test_ingest_on_ray_writes_the_same_rows_as_local(ray_cluster, tmp_path, shared_data):
-    uris = [SYNTH, str(shared_data / "rgbd" / "slambook2_rgbd_5frames"),
-            str(shared_data / "bags" / "evo" / "ROS_example.bag"),  # no image topic: a recorded failure
-            str(shared_data / "lerobot" / "so101_v30_novideo"),  # 4 episodes in one input: split over tasks
-            SYNTH]  # the same input twice: skipped as a duplicate
+    uris = [
+        SYNTH,
+        str(shared_data / "rgbd" / "slambook2_rgbd_5frames"),
+        str(shared_data / "bags" / "evo" / "ROS_example.bag"),  # no image topic: a recorded failure
+        str(shared_data / "lerobot" / "so101_v30_novideo"),  # 4 episodes in one input: split over tasks
+        SYNTH,
+    ]  # the same input twice: skipped as a duplicate
     local, remote = str(tmp_path / "local"), str(tmp_path / "ray")
-    jpeg = {"rgb": {"codec": "jpeg", "quality": 90}}  # libx264 here is not run-to-run reproducible (README "Reliability")
+    jpeg = {
+        "rgb": {"codec": "jpeg", "quality": 90}
+    }  # libx264 here is not run-to-run reproducible (README "Reliability")
     ra = d4d.ingest(uris, local, progress=False, columns=jpeg)
     rb = ingest_ray(uris, remote, progress=False, commit_every=4, columns=jpeg)
     assert rb.added == ra.added == list(range(8)) and rb.skipped_duplicates == ra.skipped_duplicates == 3
@@ -91,7 +105,9 @@ def test_learned_annotator_runs_on_an_actor_pool_loading_its_model_once(ray_clus
     ds = d4d.open_dataset(path)
     assert ds.annotations()[rep.name]["provenance"]["engine"] == "ray"
     depth = ds.read_window(3, "cam0", 0, 3, [f"{rep.name}/depth"])[f"{rep.name}/depth"]
-    assert depth.shape == (3, 64, 96) and np.isfinite(depth).all() and (depth > 0).mean() > 0.9  # aligned to sensor depth
+    assert (
+        depth.shape == (3, 64, 96) and np.isfinite(depth).all() and (depth > 0).mean() > 0.9
+    )  # aligned to sensor depth
     with pytest.raises(d4d.D4DError, match="the Ray cluster has 0"):
         annotate_ray(path, ["depth.mono"], {**params, "device": "cuda", "input_size": 84}, progress=False)
     assert d4d.verify(path, full=True).ok
@@ -134,7 +150,9 @@ def write_video(path, frames: int, size=(320, 240)) -> str:
         stream = out.add_stream("libx264", rate=30)
         stream.width, stream.height, stream.pix_fmt = size[0], size[1], "yuv420p"
         for i in range(frames):
-            out.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(cycle[i % len(cycle)]), format="rgb24")))
+            out.mux(
+                stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(cycle[i % len(cycle)]), format="rgb24"))
+            )
         out.mux(stream.encode())
     return str(path)
 
@@ -148,8 +166,14 @@ def _warm(tmp_path, path: str) -> None:
 
 def _long_run(tmp_path, path: str, n: int):
     res = ingest_ray([write_video(tmp_path / f"long{n}.mp4", n)], path, progress=False)
-    rep = annotate_ray(path, ["flow.dis"], {"preset": "ultrafast", "fb_check": "false"}, progress=False, episodes=res.added)[0]
-    assert len(res.added) == 1 and d4d.open_dataset(path).episode_info(res.added[0]).num_frames == n and rep.done == res.added
+    rep = annotate_ray(
+        path, ["flow.dis"], {"preset": "ultrafast", "fb_check": "false"}, progress=False, episodes=res.added
+    )[0]
+    assert (
+        len(res.added) == 1
+        and d4d.open_dataset(path).episode_info(res.added[0]).num_frames == n
+        and rep.done == res.added
+    )
     return res, rep
 
 
@@ -162,8 +186,10 @@ def test_memory_stays_bounded_on_a_long_video_episode(ray_cluster, tmp_path, sha
     res, rep = _long_run(tmp_path, path, n)
     driver_growth = task_memory_peak() - start
     decoded_rgb, decoded_flow = n * w * h * 3 / 2**20, n * w * h * 2 * 4 / 2**20  # 79 MB and 211 MB
-    print(f"driver +{driver_growth:.0f} MB; ingest task +{res.task_rss_growth_mb:.0f} MB; annotate task "
-          f"+{rep.task_rss_growth_mb:.0f} MB; decoded rgb {decoded_rgb:.0f} MB, decoded flow {decoded_flow:.0f} MB")
+    print(
+        f"driver +{driver_growth:.0f} MB; ingest task +{res.task_rss_growth_mb:.0f} MB; annotate task "
+        f"+{rep.task_rss_growth_mb:.0f} MB; decoded rgb {decoded_rgb:.0f} MB, decoded flow {decoded_flow:.0f} MB"
+    )
     assert driver_growth < 32, driver_growth  # the driver only ever holds fragment metadata
     assert res.task_rss_growth_mb < decoded_rgb / 3, res.task_rss_growth_mb  # frames stream through the encoder
     assert rep.task_rss_growth_mb < decoded_flow, rep.task_rss_growth_mb  # rows are flushed as they come (32 MB)
@@ -178,8 +204,10 @@ def test_memory_does_not_grow_with_episode_length(ray_cluster, tmp_path, shared_
     short = _long_run(tmp_path, path, 480)
     long = _long_run(tmp_path, path, 1440)
     extra_rgb, extra_flow = 960 * 320 * 240 * 3 / 2**20, 960 * 320 * 240 * 8 / 2**20
-    print(f"ingest +{short[0].task_rss_growth_mb:.0f} / +{long[0].task_rss_growth_mb:.0f} MB, "
-          f"annotate +{short[1].task_rss_growth_mb:.0f} / +{long[1].task_rss_growth_mb:.0f} MB")
+    print(
+        f"ingest +{short[0].task_rss_growth_mb:.0f} / +{long[0].task_rss_growth_mb:.0f} MB, "
+        f"annotate +{short[1].task_rss_growth_mb:.0f} / +{long[1].task_rss_growth_mb:.0f} MB"
+    )
     assert long[0].task_rss_growth_mb - short[0].task_rss_growth_mb < extra_rgb / 4
     # what does grow: the engine keeps a 1/16-size copy of every frame's output for the episode summary
     assert long[1].task_rss_growth_mb - short[1].task_rss_growth_mb < extra_flow / 4

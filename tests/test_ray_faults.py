@@ -13,13 +13,12 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import run_d4d
 
 import datasets4d as d4d
-from datasets4d.annotate import annotate
-from datasets4d.engines.ray_engine import annotate_ray
-from datasets4d.engines.ray_ingest import ingest_ray
-
-from conftest import run_d4d
+from datasets4d.engine.annotate import annotate
+from datasets4d.engine.ray_annotate import annotate_ray
+from datasets4d.engine.ray_ingest import ingest_ray
 
 KEY = [("episode", "ascending"), ("camera", "ascending"), ("frame", "ascending")]
 #: Bit-for-bit comparisons of ingests store RGB as JPEG: libx264 here is not run-to-run reproducible
@@ -107,7 +106,9 @@ def test_actor_killed_mid_episode_is_restarted_and_the_result_is_identical(fresh
     clean, faulty = str(tmp_path / "clean"), str(tmp_path / "faulty")
     d4d.ingest(["synthetic://tabletop?episodes=4&frames=24&seed=3&size=96x64&gt="], clean, progress=False)
     shutil.copytree(clean, faulty)
-    annotate_ray(clean, ["depth.mono"], params, progress=False, workers=2)  # the uninterrupted run, same actors' threads
+    annotate_ray(
+        clean, ["depth.mono"], params, progress=False, workers=2
+    )  # the uninterrupted run, same actors' threads
     killer = WorkerKiller("AnnotatorActor.run", after=0.05)
     killer.start()
     rep = annotate_ray(faulty, ["depth.mono"], params, progress=False, workers=2, commit_every=2)[0]
@@ -146,13 +147,16 @@ def _ray_processes() -> str:
         except OSError:
             continue
         if title.startswith("ray::") and _descends_from(pid, os.getpid()):
-            lines.append(f"pid {pid} {title} state {fields[0]} cpu {(int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK'):.1f} s")
+            lines.append(
+                f"pid {pid} {title} state {fields[0]} cpu {(int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK'):.1f} s"
+            )
     return "; ".join(lines) or "none"
 
 
 def _start_driver(cmd: list[str], log: Path) -> subprocess.Popen:
     """Start a driver process, its stderr to a file: a pipe nobody reads would block it once full (Ray forwards
-    every worker's output to the driver's stderr)."""
+    every worker's output to the driver's stderr).
+    """
     with open(log, "wb") as err:
         return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
 
@@ -171,7 +175,9 @@ def _kill_when(proc: subprocess.Popen, log: Path, path: str, committed, at_least
             proc.kill()
             proc.wait(timeout=30)
             err = log.read_text(errors="replace")[-2000:]
-            pytest.fail(f"the driver committed < {at_least} in {timeout:.0f} s; Ray processes: {ray_now}; driver stderr: {err}")
+            pytest.fail(
+                f"the driver committed < {at_least} in {timeout:.0f} s; Ray processes: {ray_now}; driver stderr: {err}"
+            )
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
@@ -182,8 +188,26 @@ def test_driver_killed_mid_annotation_keeps_the_last_commit_and_a_rerun_resumes(
     d4d.ingest(["synthetic://tabletop?episodes=10&frames=8&seed=6&size=96x64&gt="], path, progress=False)
     address = fresh_ray_cluster.get_runtime_context().gcs_address
     name = "flow.farneback@winsize=31"
-    cmd = [sys.executable, "-m", "datasets4d.cli", "annotate", path, "--with", "flow.farneback", "--param", "winsize=31",
-           "--engine", "ray", "--address", address, "--workers", "1", "--commit-every", "1", "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "datasets4d.cli",
+        "annotate",
+        path,
+        "--with",
+        "flow.farneback",
+        "--param",
+        "winsize=31",
+        "--engine",
+        "ray",
+        "--address",
+        address,
+        "--workers",
+        "1",
+        "--commit-every",
+        "1",
+        "--no-progress",
+    ]
     proc = _start_driver(cmd, tmp_path / "driver.err")
     _kill_when(proc, tmp_path / "driver.err", path, lambda p: len(d4d.open_dataset(p).annotated_episodes(name)), 2)
     ds = d4d.open_dataset(path)
@@ -194,18 +218,25 @@ def test_driver_killed_mid_annotation_keeps_the_last_commit_and_a_rerun_resumes(
     assert d4d.open_dataset(path).card == card
     rep = d4d.verify(path, full=True)
     assert rep.ok and rep.commit == card["commit"], rep.problems
-    again = annotate_ray(path, ["flow.farneback"], {"winsize": 31}, progress=False)[0]  # the re-run, on the same cluster
+    again = annotate_ray(path, ["flow.farneback"], {"winsize": 31}, progress=False)[
+        0
+    ]  # the re-run, on the same cluster
     assert again.already == len(committed) and not again.failed
     assert sorted(again.done) == sorted(set(range(10)) - committed)  # nothing committed is redone
     ds = d4d.open_dataset(path)
-    redone = [e for h in ds.card["history"] if h["commit"] > card["commit"] and h.get("annotation") == name for e in h["episodes"]]
+    redone = [
+        e
+        for h in ds.card["history"]
+        if h["commit"] > card["commit"] and h.get("annotation") == name
+        for e in h["episodes"]
+    ]
     assert not set(redone) & committed and ds.annotated_episodes(name) == set(range(10))
     assert d4d.verify(path, full=True).ok
 
 
 DRIVER = r"""
 import sys
-from datasets4d.engines.ray_ingest import ingest_ray
+from datasets4d.engine.ray_ingest import ingest_ray
 path, address, uris = sys.argv[1], sys.argv[2], sys.argv[3:]
 ingest_ray(uris, path, progress=False, address=address, workers=1, commit_every=1, columns={"rgb": {"codec": "jpeg", "quality": 90}})
 """
@@ -235,7 +266,15 @@ def test_driver_killed_mid_ingest_keeps_the_last_commit_and_a_rerun_resumes(fres
 
 def test_an_unreachable_cluster_is_a_one_line_error(tmp_path):
     path = str(tmp_path / "ds")
-    res = run_d4d("ingest", "synthetic://tabletop?episodes=1&frames=2&size=32x32", "--into", path, "--engine", "ray",
-                  "--address", "127.0.0.1:9")
+    res = run_d4d(
+        "ingest",
+        "synthetic://tabletop?episodes=1&frames=2&size=32x32",
+        "--into",
+        path,
+        "--engine",
+        "ray",
+        "--address",
+        "127.0.0.1:9",
+    )
     assert res.returncode == 1 and "Traceback" not in res.stderr
     assert res.stderr.strip().startswith("d4d: error: cannot reach the Ray cluster at 127.0.0.1:9")

@@ -1,6 +1,7 @@
 """`d4d record zenoh/KEY`: a real publisher process sends rendered tabletop frames over zenoh on
 127.0.0.1 (no multicast scouting) to a real recorder process; the recorded dataset must hold what
-was sent. One test stops the recorder with SIGINT and checks that what arrived was committed."""
+was sent. One test stops the recorder with SIGINT and checks that what arrived was committed.
+"""
 
 from __future__ import annotations
 
@@ -16,12 +17,12 @@ import numpy as np
 import pytest
 
 import datasets4d as d4d
-from datasets4d.sources.tabletop import render_episode
-from datasets4d.sources.zenoh_source import RAW_HEADER, ZenohRecorder, decode_raw, encode_raw, zenoh_config
+from datasets4d.sources.synthetic.tabletop import render_episode
+from datasets4d.sources.zenoh.recorder import RAW_HEADER, ZenohRecorder, decode_raw, encode_raw, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 D4D = [sys.executable, "-m", "datasets4d.cli"]
-PUBLISH = [sys.executable, "-m", "datasets4d.sources.zenoh_source", "publish"]
+PUBLISH = [sys.executable, "-m", "datasets4d.sources.zenoh.recorder", "publish"]
 FRAMES, FPS = 8, 10.0
 
 
@@ -37,17 +38,54 @@ def rendered():
 
 
 def start_recorder(ds: Path, port: int, *extra: str) -> subprocess.Popen:
-    proc = subprocess.Popen([*D4D, "record", "zenoh/test/robot", "--into", str(ds), "--listen", f"tcp/127.0.0.1:{port}",
-                             "--rgb-codec", "png", "--json", *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *D4D,
+            "record",
+            "zenoh/test/robot",
+            "--into",
+            str(ds),
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--rgb-codec",
+            "png",
+            "--json",
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stderr.readline()  # "recording test/robot/** into ..." once subscribed
     assert line.startswith("recording test/robot/**"), line + proc.stderr.read()
     return proc
 
 
 def publisher(port: int, fmt: str, loop: int = 1) -> subprocess.Popen:
-    return subprocess.Popen([*PUBLISH, "--key", "test/robot", "--connect", f"tcp/127.0.0.1:{port}", "--frames", str(FRAMES),
-                             "--fps", str(FPS), "--format", fmt, "--loop", str(loop), "--wait", "0.7"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [
+            *PUBLISH,
+            "--key",
+            "test/robot",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--frames",
+            str(FRAMES),
+            "--fps",
+            str(FPS),
+            "--format",
+            fmt,
+            "--loop",
+            str(loop),
+            "--wait",
+            "0.7",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_record_cdr_for_a_duration(tmp_path, rendered):
@@ -63,7 +101,12 @@ def test_record_cdr_for_a_duration(tmp_path, rendered):
         assert report["streams"][key]["received"] == FRAMES and report["streams"][key]["dropped_buffer_full"] == 0
     ds = d4d.open_dataset(str(tmp_path / "ds"))
     ep = ds.episodes()[0]
-    assert ep["source"] == "zenoh" and ep["cameras"] == ["cam0"] and ep["num_frames"] == FRAMES and ep["fps"] == pytest.approx(FPS)
+    assert (
+        ep["source"] == "zenoh"
+        and ep["cameras"] == ["cam0"]
+        and ep["num_frames"] == FRAMES
+        and ep["fps"] == pytest.approx(FPS)
+    )
     meta = json.loads(ep["meta"])
     assert meta["cameras"]["cam0"]["image_key"] == "test/robot/cam0/image" and meta["recording"]["frames"] == FRAMES
     w = ds.read_window(0, "cam0", 0, FRAMES, ["rgb", "depth", "intrinsics", "state", "timestamp"])
@@ -117,7 +160,8 @@ def test_raw_header_round_trip():
 
 def publish_to(rec: ZenohRecorder, port: int, images: list[np.ndarray], read):
     """Start `rec`, publish `images` (10 fps stamps) to its KEY/cam0/image from a zenoh session of this process
-    connected to `port`, wait until all arrived, stop it and return `read(rec)`; closes both sessions."""
+    connected to `port`, wait until all arrived, stop it and return `read(rec)`; closes both sessions.
+    """
     import zenoh
 
     rec.start()
@@ -139,7 +183,8 @@ def publish_to(rec: ZenohRecorder, port: int, images: list[np.ndarray], read):
 
 def test_full_buffer_drops_oldest_and_counts(rendered):
     """In one process, a real zenoh publisher and recorder; the recorder does not drain while 10
-    frames arrive, so a 3-sample buffer keeps the newest 3 and counts 7 drops."""
+    frames arrive, so a 3-sample buffer keeps the newest 3 and counts 7 drops.
+    """
     port = free_port()
     rec = ZenohRecorder("test/buf", zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]), buffer=3, settle_s=0.0)
     frames = publish_to(rec, port, [rendered[i % FRAMES].rgb for i in range(10)], lambda r: list(r.frames()))
@@ -149,12 +194,27 @@ def test_full_buffer_drops_oldest_and_counts(rendered):
 
 
 def test_record_bad_source_and_nothing_heard(tmp_path):
-    from datasets4d.cli import main
+    from datasets4d.cli.main import main
 
     assert main(["record", "ros/foo", "--into", str(tmp_path / "ds")]) == 1
     port = free_port()
-    proc = subprocess.run([*D4D, "record", "zenoh/nobody", "--into", str(tmp_path / "ds"), "--listen", f"tcp/127.0.0.1:{port}",
-                           "--duration", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            *D4D,
+            "record",
+            "zenoh/nobody",
+            "--into",
+            str(tmp_path / "ds"),
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--duration",
+            "1",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1
     assert "d4d: error: zenoh/nobody: nothing recorded: no message arrived on nobody/**" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -164,5 +224,7 @@ def test_episode_seconds_cuts_the_recording(rendered):
     """--episode-seconds 0.35 at 10 fps: frames 0-3 form the first episode, 4-7 the second."""
     port = free_port()
     rec = ZenohRecorder("test/cut", zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]), settle_s=0.0, episode_seconds=0.35)
-    episodes = publish_to(rec, port, [r.rgb for r in rendered], lambda r: [[f.timestamp for f in ep.frames] for ep in r.episodes()])
+    episodes = publish_to(
+        rec, port, [r.rgb for r in rendered], lambda r: [[f.timestamp for f in ep.frames] for ep in r.episodes()]
+    )
     assert episodes == [pytest.approx([0.0, 0.1, 0.2, 0.3])] * 2

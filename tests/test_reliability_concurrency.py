@@ -8,14 +8,19 @@ import subprocess
 import sys
 import time
 
-import datasets4d as d4d
-
 from conftest import run_d4d
+
+import datasets4d as d4d
 
 
 def d4d_proc(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "datasets4d.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return subprocess.Popen(
+        [sys.executable, "-m", "datasets4d.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
 
 
 def finish(proc: subprocess.Popen, timeout: float = 240) -> tuple[int, str, str]:
@@ -62,7 +67,9 @@ def test_two_ingests_append_at_once_one_waits_for_the_writer_lock(tmp_path):
     assert ds.episode_ids() == list(range(8)) and ds.num_frames == 80
     # each process's episodes are contiguous: one held the writer lock while the other waited
     names = [e["source_uri"].split("seed=")[1].split("&")[0] for e in ds.episodes()]
-    assert names in (["2"] * 2 + ["3"] * 2 + ["4"] * 2 + ["5"] * 2, ["4"] * 2 + ["5"] * 2 + ["2"] * 2 + ["3"] * 2), names
+    assert names in (["2"] * 2 + ["3"] * 2 + ["4"] * 2 + ["5"] * 2, ["4"] * 2 + ["5"] * 2 + ["2"] * 2 + ["3"] * 2), (
+        names
+    )
 
 
 def _wait_for_lock(path: str, name: str, proc: subprocess.Popen, timeout: float = 60) -> None:

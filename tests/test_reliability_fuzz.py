@@ -59,10 +59,10 @@ def mutate_bytes(data: bytes, rng: random.Random, cheap: bool = False) -> tuple[
         return bytes(buf), f"{k} bit flips in the first {hi} bytes" if op == "header" else f"{k} bit flips"
     if op == "zero":
         size, at = rng.choice([16, 256, 4096]), rng.randrange(n)
-        buf[at:at + size] = bytes(len(buf[at:at + size]))
+        buf[at : at + size] = bytes(len(buf[at : at + size]))
         return bytes(buf), f"zero {size} bytes at {at}"
     size, src, dst = rng.choice([64, 1024, 8192]), rng.randrange(n), rng.randrange(n)
-    return bytes(buf[:dst] + buf[src:src + size] + buf[dst:]), f"duplicate {size} bytes from {src} at {dst}"
+    return bytes(buf[:dst] + buf[src : src + size] + buf[dst:]), f"duplicate {size} bytes from {src} at {dst}"
 
 
 def mutate_text(text: str, rng: random.Random) -> tuple[str, str]:
@@ -162,7 +162,12 @@ def build_case(family: str, rng: random.Random, work: Path, quick: bool) -> tupl
             return str(root), f"{victim.name}: removed", {}
         return str(root), _mutate_file(_pick(root, rng, {"pose": 3.0}), rng), {}
     if family == "rosbag1":
-        name, traj = rng.choice([("ROS_example.bag", {"topic": "groundtruth"}), ("tf_example.bag", {"parent": "odom", "child": "base_link"})])
+        name, traj = rng.choice(
+            [
+                ("ROS_example.bag", {"topic": "groundtruth"}),
+                ("tf_example.bag", {"parent": "odom", "child": "base_link"}),
+            ]
+        )
         if quick:
             name, traj = "tf_example.bag", {"parent": "odom", "child": "base_link"}
         path = _copy(DATA / "bags" / "evo" / name, work / name)
@@ -175,8 +180,8 @@ def build_case(family: str, rng: random.Random, work: Path, quick: bool) -> tupl
         path = _copy(DATA / "bags" / "evo" / "nav2_turtlebot.mcap", work / "nav2.mcap")
         return str(path), _mutate_file(path, rng), {"topic": "/odom"}
     if family == "imagebag":
-        from datasets4d.sources.rosbag import write_tabletop_bag
-        from datasets4d.sources.tabletop import render_episode
+        from datasets4d.sources.ros.rosbag import write_tabletop_bag
+        from datasets4d.sources.synthetic.tabletop import render_episode
 
         frames = {"cam0": list(render_episode(3, num_frames=4, width=48, height=32, fps=10).frames)}
         enc = rng.choice(["rgb8", "jpeg", "png", "bgr8"])
@@ -243,7 +248,8 @@ def run_case(family: str, index: int, seed: int, base: str, tmp: Path, quick: bo
     except Exception as e:  # a traceback that would have escaped the CLI
         out["outcome"] = "escape"
         out["detail"] = f"{type(e).__name__}: {str(e)[:300]} | " + " <- ".join(
-            f"{Path(f.filename).name}:{f.lineno}" for f in reversed(traceback.extract_tb(e.__traceback__)[-4:]))
+            f"{Path(f.filename).name}:{f.lineno}" for f in reversed(traceback.extract_tb(e.__traceback__)[-4:])
+        )
     finally:
         signal.alarm(0)
     if out.get("outcome") not in ("hang", "escape"):
@@ -266,14 +272,21 @@ def harness(args: argparse.Namespace) -> None:
     signal.signal(signal.SIGALRM, _alarm)
     tmp = Path(tempfile.mkdtemp(prefix="d4d-fuzz-"))
     base = str(tmp / "base")
-    d4d.ingest(["synthetic://tabletop?episodes=1&frames=4&seed=9&size=32x32"], base, progress=False,
-               columns={"rgb": {"codec": "jpeg", "quality": 80}})
+    d4d.ingest(
+        ["synthetic://tabletop?episodes=1&frames=4&seed=9&size=32x32"],
+        base,
+        progress=False,
+        columns={"rgb": {"codec": "jpeg", "quality": 80}},
+    )
     deadline = time.monotonic() + args.budget_s
-    todo = cases(args.seed, args.per_family, args.families.split(","))[args.start:]
+    todo = cases(args.seed, args.per_family, args.families.split(","))[args.start :]
     try:
         for k, (family, index) in enumerate(todo, start=args.start):
             if time.monotonic() > deadline:
-                print(json.dumps({"case": k, "family": family, "index": index, "outcome": "not-run (time budget)"}), flush=True)
+                print(
+                    json.dumps({"case": k, "family": family, "index": index, "outcome": "not-run (time budget)"}),
+                    flush=True,
+                )
                 continue
             print(json.dumps({"start": k}), flush=True)
             print(json.dumps({"case": k, **run_case(family, index, args.seed, base, tmp, args.quick)}), flush=True)
@@ -281,16 +294,29 @@ def harness(args: argparse.Namespace) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def run_campaign(seed: int, per_family: int, families: tuple[str, ...] = FAMILIES, budget_s: float = 600,
-                 quick: bool = False) -> list[dict]:
+def run_campaign(
+    seed: int, per_family: int, families: tuple[str, ...] = FAMILIES, budget_s: float = 600, quick: bool = False
+) -> list[dict]:
     """Run every case in harness subprocesses; a crashed harness is recorded and restarted after the case."""
     results: list[dict] = []
     start, total = 0, len(cases(seed, per_family, list(families)))
     t0 = time.monotonic()
     while start < total:
-        cmd = [sys.executable, __file__, "--harness", "--seed", str(seed), "--per-family", str(per_family),
-               "--families", ",".join(families), "--start", str(start),
-               "--budget-s", str(max(1.0, budget_s - (time.monotonic() - t0)))] + (["--quick"] if quick else [])
+        cmd = [
+            sys.executable,
+            __file__,
+            "--harness",
+            "--seed",
+            str(seed),
+            "--per-family",
+            str(per_family),
+            "--families",
+            ",".join(families),
+            "--start",
+            str(start),
+            "--budget-s",
+            str(max(1.0, budget_s - (time.monotonic() - t0))),
+        ] + (["--quick"] if quick else [])
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=budget_s + 4 * CASE_TIMEOUT_S)
         started = None
         for line in proc.stdout.splitlines():
@@ -307,8 +333,15 @@ def run_campaign(seed: int, per_family: int, families: tuple[str, ...] = FAMILIE
             if started is None:
                 raise RuntimeError(f"fuzz harness failed outside a case: {proc.stderr[-2000:]}")
             family, index = cases(seed, per_family, list(families))[started]
-            results.append({"case": started, "family": family, "index": index, "outcome": "crash",
-                            "detail": f"harness exited {proc.returncode}: {proc.stderr.strip()[-300:]}"})
+            results.append(
+                {
+                    "case": started,
+                    "family": family,
+                    "index": index,
+                    "outcome": "crash",
+                    "detail": f"harness exited {proc.returncode}: {proc.stderr.strip()[-300:]}",
+                }
+            )
             start = started + 1
     return results
 
@@ -326,7 +359,9 @@ def summarize(results: list[dict]) -> str:
         lines.append(f"{fam:9s} {len(rs):3d} cases: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     for r in results:
         if r["outcome"] in BAD:
-            lines.append(f"  FAIL {r['family']}#{r['index']} {r.get('mutation', '')}: {r['outcome']}: {r.get('detail', '')}")
+            lines.append(
+                f"  FAIL {r['family']}#{r['index']} {r.get('mutation', '')}: {r['outcome']}: {r.get('detail', '')}"
+            )
     return "\n".join(lines)
 
 

@@ -9,15 +9,23 @@ import subprocess
 
 import numpy as np
 import pytest
-
 from conftest import run_d4d
+
 from datasets4d import create_dataset, ingest, open_dataset
-from datasets4d.report import write_report
+from datasets4d.analysis.report import write_report
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 needs_browser = pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (make env installs it)")
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 CHECK = """<script>window.addEventListener("load", function () {
   var imgs = Array.from(document.images);
   var ok = imgs.filter(function (i) { return i.complete && i.naturalWidth > 0; });
@@ -36,12 +44,26 @@ def report_dir(tmp_path_factory):
 
 
 def _browser(tmp_path, *args, timeout=60):
-    return subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def test_report_files(report_dir):
     names = {p.name for p in report_dir.iterdir()}
-    assert {"index.html", "stats.json", "dataset_stats.json", "groups.png", "depth.png", "flow.png", "motion.png", "state_action.png"} <= names
+    assert {
+        "index.html",
+        "stats.json",
+        "dataset_stats.json",
+        "groups.png",
+        "depth.png",
+        "flow.png",
+        "motion.png",
+        "state_action.png",
+    } <= names
     assert len([n for n in names if n.startswith("thumb_")]) == 3
     page = (report_dir / "index.html").read_text()
     for src in re.findall(r'<img class="plot" src="([^"]+)"', page):

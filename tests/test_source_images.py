@@ -12,8 +12,15 @@ import pytest
 
 import datasets4d as d4d
 from datasets4d.errors import SourceError
-from datasets4d.sources.images import (ImagesSource, associate, detect_layout, intrinsics_matrix, load_calibration,
-                                       natural_key, quat_pose)
+from datasets4d.sources.images.source import (
+    ImagesSource,
+    associate,
+    detect_layout,
+    intrinsics_matrix,
+    load_calibration,
+    natural_key,
+    quat_pose,
+)
 
 SLAMBOOK = Path("rgbd/slambook2_rgbd_5frames")
 TUM_PAIR = Path("rgbd/tum_fr1_desk_pair")
@@ -64,7 +71,11 @@ def test_slambook_color_depth_pose(shared_data, tmp_path):
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
     np.testing.assert_allclose(win["pose"][2][:3, 3], poses[2, :3])
     meta = json.loads(ep["meta"])
-    assert meta["layout"] == "rgbd" and meta["depth_units_per_metre"] == 1000.0 and meta["intrinsics_from"] == "--intrinsics"
+    assert (
+        meta["layout"] == "rgbd"
+        and meta["depth_units_per_metre"] == 1000.0
+        and meta["intrinsics_from"] == "--intrinsics"
+    )
 
 
 def test_tum_pair_folder_with_calibration_file(shared_data, tmp_path):
@@ -92,10 +103,14 @@ def tum_folder(shared_data, tmp_path) -> Path:
     for i, (tr, td) in enumerate(zip(rgb_t, depth_t)):
         shutil.copy(src / f"{i % 2 + 1}.png", d / "rgb" / f"{tr:.6f}.png")
         shutil.copy(src / f"{i % 2 + 1}_depth.png", d / "depth" / f"{td:.6f}.png")
-    (d / "rgb.txt").write_text("# color images\n# timestamp filename\n" + "".join(f"{t:.6f} rgb/{t:.6f}.png\n" for t in rgb_t))
+    (d / "rgb.txt").write_text(
+        "# color images\n# timestamp filename\n" + "".join(f"{t:.6f} rgb/{t:.6f}.png\n" for t in rgb_t)
+    )
     (d / "depth.txt").write_text("# depth maps\n" + "".join(f"{t:.6f} depth/{t:.6f}.png\n" for t in depth_t))
     gt_t = 99.95 + 0.01 * np.arange(13)  # 99.95 .. 100.07  # ends before the last colour frame: it has no pose
-    lines = [f"{t:.4f} {t - 100:.4f} 0.5 1.0 0 0 {np.sin((t - 100) / 2):.6f} {np.cos((t - 100) / 2):.6f}\n" for t in gt_t]
+    lines = [
+        f"{t:.4f} {t - 100:.4f} 0.5 1.0 0 0 {np.sin((t - 100) / 2):.6f} {np.cos((t - 100) / 2):.6f}\n" for t in gt_t
+    ]
     (d / "groundtruth.txt").write_text("# ground truth trajectory\n" + "".join(lines))
     return d
 
@@ -116,7 +131,9 @@ def test_tum_association(tum_folder, tmp_path):
         g = round(t, 2)  # the nearest 100 Hz sample
         yaw = g - 100
         np.testing.assert_allclose(win["pose"][i][:3, 3], [yaw, 0.5, 1.0], atol=1e-4)
-        np.testing.assert_allclose(win["pose"][i][:3, :3], quat_pose([0, 0, 0], [0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])[:3, :3], atol=1e-5)
+        np.testing.assert_allclose(
+            win["pose"][i][:3, :3], quat_pose([0, 0, 0], [0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])[:3, :3], atol=1e-5
+        )
 
 
 def test_associate_is_nearest_and_unique():
@@ -159,7 +176,9 @@ def test_folder_of_sequences(shared_data, tmp_path):
 def test_calibration_formats(tmp_path):
     K = np.array([[500.0, 0, 320], [0, 501, 240], [0, 0, 1]])
     (tmp_path / "a.json").write_text(json.dumps({"K": K.ravel().tolist()}))
-    (tmp_path / "b.yaml").write_text("image_width: 640\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [500, 0, 320, 0, 501, 240, 0, 0, 1]\n")
+    (tmp_path / "b.yaml").write_text(
+        "image_width: 640\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [500, 0, 320, 0, 501, 240, 0, 0, 1]\n"
+    )
     (tmp_path / "c.yaml").write_text("Camera.fx: 500\nCamera.fy: 501\nCamera.cx: 320\nCamera.cy: 240\n")
     fs = cv2.FileStorage(str(tmp_path / "d.yml"), cv2.FILE_STORAGE_WRITE)
     fs.write("camera_matrix", K)

@@ -70,7 +70,7 @@ def test_real_v30_without_videos_ingests_its_tabular_part(shared_data, tmp_path,
 
 
 def write_with_lerobot(root: Path, frames: dict, use_videos: bool, vcodec: str = "libsvtav1") -> None:
-    from datasets4d.lerobot_compat import import_lerobot_dataset
+    from datasets4d.util.compat import import_lerobot_dataset
 
     LeRobotDataset = import_lerobot_dataset()
     kind = "video" if use_videos else "image"
@@ -80,13 +80,26 @@ def write_with_lerobot(root: Path, frames: dict, use_videos: bool, vcodec: str =
     }
     features["observation.state"] = {"dtype": "float32", "shape": (3,), "names": ["a", "b", "c"]}
     features["action"] = {"dtype": "float32", "shape": (2,), "names": ["x", "y"]}
-    ds = LeRobotDataset.create("local/interop", fps=10, root=root, features=features, use_videos=use_videos,
-                               robot_type="toy_arm", vcodec=vcodec)
+    ds = LeRobotDataset.create(
+        "local/interop",
+        fps=10,
+        root=root,
+        features=features,
+        use_videos=use_videos,
+        robot_type="toy_arm",
+        vcodec=vcodec,
+    )
     g = 0
     for e, n in enumerate(LENGTHS):
         for _ in range(n):
-            ds.add_frame({**{f"observation.images.{c}": frames[c][g] for c in SIZES},
-                          "observation.state": state_of(g), "action": action_of(g), "task": f"task {e % 2}"})
+            ds.add_frame(
+                {
+                    **{f"observation.images.{c}": frames[c][g] for c in SIZES},
+                    "observation.state": state_of(g),
+                    "action": action_of(g),
+                    "task": f"task {e % 2}",
+                }
+            )
             g += 1
         ds.save_episode()
     ds.finalize()
@@ -104,17 +117,24 @@ def lerobot_roots(real_frames, tmp_path_factory) -> dict[str, Path]:
 
 def lerobot_reference(root: Path) -> list[dict]:
     """What LeRobotDataset itself returns for every frame, converted to uint8 HWC."""
-    from datasets4d.lerobot_compat import import_lerobot_dataset
+    from datasets4d.util.compat import import_lerobot_dataset
 
     ds = import_lerobot_dataset()("local/interop", root=root)
     out = []
     for i in range(len(ds)):
         item = ds[i]
-        out.append({
-            **{c: (item[f"observation.images.{c}"].numpy() * 255).round().astype(np.uint8).transpose(1, 2, 0) for c in SIZES},
-            "state": item["observation.state"].numpy(), "action": item["action"].numpy(),
-            "episode": int(item["episode_index"]), "task": item["task"],
-        })
+        out.append(
+            {
+                **{
+                    c: (item[f"observation.images.{c}"].numpy() * 255).round().astype(np.uint8).transpose(1, 2, 0)
+                    for c in SIZES
+                },
+                "state": item["observation.state"].numpy(),
+                "action": item["action"].numpy(),
+                "episode": int(item["episode_index"]),
+                "task": item["task"],
+            }
+        )
     return out
 
 
@@ -133,7 +153,12 @@ def test_lerobot_written_dataset_ingests_frame_exact(lerobot_roots, real_frames,
         for cam in SIZES:
             win = ds.read_window(e["episode"], cam, 0, n, ["rgb", "state", "action"])
             theirs = np.stack([ref[g + i][cam] for i in range(n)])
-            assert np.array_equal(win["rgb"], theirs), (kind, e["episode"], cam, np.abs(win["rgb"].astype(int) - theirs).max())
+            assert np.array_equal(win["rgb"], theirs), (
+                kind,
+                e["episode"],
+                cam,
+                np.abs(win["rgb"].astype(int) - theirs).max(),
+            )
             assert np.array_equal(win["state"], np.stack([ref[g + i]["state"] for i in range(n)]))
             assert np.array_equal(win["action"], np.stack([ref[g + i]["action"] for i in range(n)]))
             assert np.array_equal(win["action"], np.stack([action_of(g + i) for i in range(n)]))
@@ -172,38 +197,72 @@ def test_reingest_is_noop(lerobot_roots, tmp_path):
 def write_v21(root: Path, frames: dict, absent_episode: int | None = None) -> None:
     """LeRobot v2.1 on disk: per-episode parquet and mp4 files, jsonl metadata (as lerobot 0.3 wrote it)."""
     fps = 10
-    features = {f"observation.images.{c}": {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
-                                            "info": {"video.codec": "h264", "video.fps": fps}} for c, (w, h) in SIZES.items()}
-    features.update({
-        "observation.state": {"dtype": "float32", "shape": [3], "names": {"motors": ["a", "b", "c"]}},
-        "action": {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
-        **{k: {"dtype": t, "shape": [1], "names": None} for k, t in
-           (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"), ("index", "int64"), ("task_index", "int64"))},
-    })
-    info = {"codebase_version": "v2.1", "robot_type": "toy_arm", "total_episodes": len(LENGTHS), "total_frames": sum(LENGTHS),
-            "total_tasks": 2, "total_videos": 2 * len(LENGTHS), "total_chunks": 1, "chunks_size": 1000, "fps": fps,
-            "splits": {"train": f"0:{len(LENGTHS)}"},
-            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-            "features": features}
+    features = {
+        f"observation.images.{c}": {
+            "dtype": "video",
+            "shape": [h, w, 3],
+            "names": ["height", "width", "channels"],
+            "info": {"video.codec": "h264", "video.fps": fps},
+        }
+        for c, (w, h) in SIZES.items()
+    }
+    features.update(
+        {
+            "observation.state": {"dtype": "float32", "shape": [3], "names": {"motors": ["a", "b", "c"]}},
+            "action": {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
+            **{
+                k: {"dtype": t, "shape": [1], "names": None}
+                for k, t in (
+                    ("timestamp", "float32"),
+                    ("frame_index", "int64"),
+                    ("episode_index", "int64"),
+                    ("index", "int64"),
+                    ("task_index", "int64"),
+                )
+            },
+        }
+    )
+    info = {
+        "codebase_version": "v2.1",
+        "robot_type": "toy_arm",
+        "total_episodes": len(LENGTHS),
+        "total_frames": sum(LENGTHS),
+        "total_tasks": 2,
+        "total_videos": 2 * len(LENGTHS),
+        "total_chunks": 1,
+        "chunks_size": 1000,
+        "fps": fps,
+        "splits": {"train": f"0:{len(LENGTHS)}"},
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        "features": features,
+    }
     (root / "meta").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
-    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": f"task {i}"}) + "\n" for i in range(2)))
-    (root / "meta" / "episodes.jsonl").write_text("".join(
-        json.dumps({"episode_index": e, "tasks": [f"task {e % 2}"], "length": n}) + "\n" for e, n in enumerate(LENGTHS)))
+    (root / "meta" / "tasks.jsonl").write_text(
+        "".join(json.dumps({"task_index": i, "task": f"task {i}"}) + "\n" for i in range(2))
+    )
+    (root / "meta" / "episodes.jsonl").write_text(
+        "".join(
+            json.dumps({"episode_index": e, "tasks": [f"task {e % 2}"], "length": n}) + "\n"
+            for e, n in enumerate(LENGTHS)
+        )
+    )
     g = 0
     for e, n in enumerate(LENGTHS):
         idx = list(range(g, g + n))
         if e != absent_episode:
-            table = pa.table({
-                "observation.state": pa.array([state_of(i).tolist() for i in idx], pa.list_(pa.float32(), 3)),
-                "action": pa.array([action_of(i).tolist() for i in idx], pa.list_(pa.float32(), 2)),
-                "timestamp": pa.array([i / fps for i in range(n)], pa.float32()),
-                "frame_index": pa.array(range(n), pa.int64()),
-                "episode_index": pa.array([e] * n, pa.int64()),
-                "index": pa.array(idx, pa.int64()),
-                "task_index": pa.array([e % 2] * n, pa.int64()),
-            })
+            table = pa.table(
+                {
+                    "observation.state": pa.array([state_of(i).tolist() for i in idx], pa.list_(pa.float32(), 3)),
+                    "action": pa.array([action_of(i).tolist() for i in idx], pa.list_(pa.float32(), 2)),
+                    "timestamp": pa.array([i / fps for i in range(n)], pa.float32()),
+                    "frame_index": pa.array(range(n), pa.int64()),
+                    "episode_index": pa.array([e] * n, pa.int64()),
+                    "index": pa.array(idx, pa.int64()),
+                    "task_index": pa.array([e % 2] * n, pa.int64()),
+                }
+            )
             path = root / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
             path.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(table, path)
@@ -240,7 +299,9 @@ def test_v21_layout(real_frames, tmp_path, caplog):
                 ref = np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
             win = ds.read_window(e["episode"], cam, 0, n, ["rgb", "state", "action", "timestamp"])
             assert np.array_equal(win["rgb"], ref)
-            psnr = 10 * np.log10(255**2 / np.mean((win["rgb"] - np.stack(real_frames[cam][first:first + n]).astype(float)) ** 2))
+            psnr = 10 * np.log10(
+                255**2 / np.mean((win["rgb"] - np.stack(real_frames[cam][first : first + n]).astype(float)) ** 2)
+            )
             assert psnr > 30
             assert np.array_equal(win["state"], np.stack([state_of(first + i) for i in range(n)]))
             assert np.array_equal(win["action"], np.stack([action_of(first + i) for i in range(n)]))
@@ -251,7 +312,7 @@ def test_v21_layout(real_frames, tmp_path, caplog):
 
 def test_v21_reads_as_lerobot_reads_its_own_conversion(real_frames, tmp_path):
     """A v2.1 dataset, converted to v3.0 by the real lerobot converter: our v2.1 read equals LeRobot's own read."""
-    from datasets4d.lerobot_compat import import_lerobot_dataset
+    from datasets4d.util.compat import import_lerobot_dataset
 
     LeRobotDataset = import_lerobot_dataset()
     from lerobot.datasets.v30.convert_dataset_v21_to_v30 import convert_dataset
@@ -260,9 +321,25 @@ def test_v21_reads_as_lerobot_reads_its_own_conversion(real_frames, tmp_path):
     write_v21(root, real_frames)
     stats, g = [], 0
     for e, n in enumerate(LENGTHS):  # the converter aggregates per-episode stats (meta/episodes_stats.jsonl)
-        vec = {k: np.stack([f(g + i) for i in range(n)]) for k, f in (("observation.state", state_of), ("action", action_of))}
-        stats.append({"episode_index": e, "stats": {k: {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
-                                                         "std": v.std(0).tolist(), "count": [n]} for k, v in vec.items()}})
+        vec = {
+            k: np.stack([f(g + i) for i in range(n)])
+            for k, f in (("observation.state", state_of), ("action", action_of))
+        }
+        stats.append(
+            {
+                "episode_index": e,
+                "stats": {
+                    k: {
+                        "min": v.min(0).tolist(),
+                        "max": v.max(0).tolist(),
+                        "mean": v.mean(0).tolist(),
+                        "std": v.std(0).tolist(),
+                        "count": [n],
+                    }
+                    for k, v in vec.items()
+                },
+            }
+        )
         g += n
     (root / "meta" / "episodes_stats.jsonl").write_text("".join(json.dumps(s) + "\n" for s in stats))
     convert_dataset("local/v21", root=tmp_path, push_to_hub=False)  # v3.0 in root, the v2.1 original in v21_old
@@ -275,12 +352,21 @@ def test_v21_reads_as_lerobot_reads_its_own_conversion(real_frames, tmp_path):
     g = 0
     for e, n in enumerate(LENGTHS):
         for cam in SIZES:
-            ref = np.stack([(theirs[g + i][f"observation.images.{cam}"].numpy() * 255).round().astype(np.uint8).transpose(1, 2, 0)
-                            for i in range(n)])
+            ref = np.stack(
+                [
+                    (theirs[g + i][f"observation.images.{cam}"].numpy() * 255)
+                    .round()
+                    .astype(np.uint8)
+                    .transpose(1, 2, 0)
+                    for i in range(n)
+                ]
+            )
             for episode in (e, e + 3):  # read from the v2.1 layout, and from the converted v3.0 one
                 win = ds.read_window(episode, cam, 0, n, ["rgb", "state"])
                 assert np.array_equal(win["rgb"], ref), (episode, cam)
-                assert np.array_equal(win["state"], np.stack([theirs[g + i]["observation.state"].numpy() for i in range(n)]))
+                assert np.array_equal(
+                    win["state"], np.stack([theirs[g + i]["observation.state"].numpy() for i in range(n)])
+                )
         g += n
 
 

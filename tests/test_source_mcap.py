@@ -1,6 +1,7 @@
 """mcap source: MCAP files written by the real mcap writers (mcap_ros2 for ROS 2 CDR, mcap.writer for
 Foxglove JSON, mcap_protobuf for Foxglove protobuf) hold rendered tabletop frames and must ingest
-frame-exact; the real nav2_turtlebot.mcap is read for its poses and tf, and agrees with rosbags."""
+frame-exact; the real nav2_turtlebot.mcap is read for its poses and tf, and agrees with rosbags.
+"""
 
 from __future__ import annotations
 
@@ -15,10 +16,10 @@ import pytest
 
 import datasets4d as d4d
 from datasets4d.errors import SourceError
-from datasets4d.sources.mcap_source import McapLog, read_trajectory
-from datasets4d.sources.ros_messages import MessageBuilder, matrix_to_quat
-from datasets4d.sources.rosbag import TABLETOP_JOINTS, RosbagLog, trajectory_of_tf, trajectory_of_topic
-from datasets4d.sources.tabletop import render_episode
+from datasets4d.sources.ros.mcap import McapLog, read_trajectory
+from datasets4d.sources.ros.messages import MessageBuilder, matrix_to_quat
+from datasets4d.sources.ros.rosbag import TABLETOP_JOINTS, RosbagLog, trajectory_of_tf, trajectory_of_topic
+from datasets4d.sources.synthetic.tabletop import render_episode
 
 EVO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bags" / "evo"
 NAV2 = EVO / "nav2_turtlebot.mcap"
@@ -78,7 +79,9 @@ def write_ros2_mcap(path: Path, frames) -> None:
         def put(topic, msg, t):
             name = msg.__msgtype__
             if name not in schemas:
-                schemas[name] = w.register_msgdef(name.replace("/msg/", "/"), ts.generate_msgdef(name, ros_version=2)[0])
+                schemas[name] = w.register_msgdef(
+                    name.replace("/msg/", "/"), ts.generate_msgdef(name, ros_version=2)[0]
+                )
             w.write_message(topic, schemas[name], plain(msg), log_time=t + 1000, publish_time=t)
 
         for i, fr in enumerate(frames):
@@ -113,11 +116,20 @@ def write_foxglove_json(path: Path, frames, compressed: bool = False) -> None:
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="datasets4d tests")
-        sch = {n: w.register_schema(name=n, encoding="jsonschema", data=json.dumps({"title": n, "type": "object"}).encode()) for n in names}
-        ch = {"/cam0/image": w.register_channel("/cam0/image", "json", sch["foxglove.CompressedImage" if compressed else "foxglove.RawImage"]),
-              "/cam0/depth": w.register_channel("/cam0/depth", "json", sch["foxglove.RawImage"]),
-              "/cam0/calibration": w.register_channel("/cam0/calibration", "json", sch["foxglove.CameraCalibration"]),
-              "/tf": w.register_channel("/tf", "json", sch["foxglove.FrameTransform"])}
+        sch = {
+            n: w.register_schema(
+                name=n, encoding="jsonschema", data=json.dumps({"title": n, "type": "object"}).encode()
+            )
+            for n in names
+        }
+        ch = {
+            "/cam0/image": w.register_channel(
+                "/cam0/image", "json", sch["foxglove.CompressedImage" if compressed else "foxglove.RawImage"]
+            ),
+            "/cam0/depth": w.register_channel("/cam0/depth", "json", sch["foxglove.RawImage"]),
+            "/cam0/calibration": w.register_channel("/cam0/calibration", "json", sch["foxglove.CameraCalibration"]),
+            "/tf": w.register_channel("/tf", "json", sch["foxglove.FrameTransform"]),
+        }
         for i, fr in enumerate(frames):
             t = T0 + i * PERIOD
 
@@ -127,17 +139,60 @@ def write_foxglove_json(path: Path, frames, compressed: bool = False) -> None:
             b64 = lambda b: base64.b64encode(b).decode()  # noqa: E731
             if compressed:
                 ok, png = cv2.imencode(".png", cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
-                put("/cam0/image", {"timestamp": _stamp(t), "frame_id": "cam0", "format": "png", "data": b64(png.tobytes())})
+                put(
+                    "/cam0/image",
+                    {"timestamp": _stamp(t), "frame_id": "cam0", "format": "png", "data": b64(png.tobytes())},
+                )
             else:
-                put("/cam0/image", {"timestamp": _stamp(t), "frame_id": "cam0", "width": 64, "height": 48, "encoding": "rgb8",
-                                    "step": 64 * 3, "data": b64(fr.rgb.tobytes())})
-            put("/cam0/depth", {"timestamp": _stamp(t), "frame_id": "cam0", "width": 64, "height": 48, "encoding": "32FC1",
-                                "step": 64 * 4, "data": b64(fr.depth.astype("<f4").tobytes())})
-            put("/cam0/calibration", {"timestamp": _stamp(t), "frame_id": "cam0", "width": 64, "height": 48, "distortion_model": "plumb_bob",
-                                      "D": [0.0] * 5, "K": fr.intrinsics.ravel().tolist(), "R": np.eye(3).ravel().tolist(), "P": [0.0] * 12})
+                put(
+                    "/cam0/image",
+                    {
+                        "timestamp": _stamp(t),
+                        "frame_id": "cam0",
+                        "width": 64,
+                        "height": 48,
+                        "encoding": "rgb8",
+                        "step": 64 * 3,
+                        "data": b64(fr.rgb.tobytes()),
+                    },
+                )
+            put(
+                "/cam0/depth",
+                {
+                    "timestamp": _stamp(t),
+                    "frame_id": "cam0",
+                    "width": 64,
+                    "height": 48,
+                    "encoding": "32FC1",
+                    "step": 64 * 4,
+                    "data": b64(fr.depth.astype("<f4").tobytes()),
+                },
+            )
+            put(
+                "/cam0/calibration",
+                {
+                    "timestamp": _stamp(t),
+                    "frame_id": "cam0",
+                    "width": 64,
+                    "height": 48,
+                    "distortion_model": "plumb_bob",
+                    "D": [0.0] * 5,
+                    "K": fr.intrinsics.ravel().tolist(),
+                    "R": np.eye(3).ravel().tolist(),
+                    "P": [0.0] * 12,
+                },
+            )
             q = matrix_to_quat(fr.pose[:3, :3])
-            put("/tf", {"timestamp": _stamp(t), "parent_frame_id": "world", "child_frame_id": "cam0",
-                        "translation": dict(zip("xyz", fr.pose[:3, 3].tolist())), "rotation": dict(zip("xyzw", q.tolist()))})
+            put(
+                "/tf",
+                {
+                    "timestamp": _stamp(t),
+                    "parent_frame_id": "world",
+                    "child_frame_id": "cam0",
+                    "translation": dict(zip("xyz", fr.pose[:3, 3].tolist())),
+                    "rotation": dict(zip("xyzw", q.tolist())),
+                },
+            )
         w.finish()
 
 
@@ -165,12 +220,34 @@ def test_foxglove_protobuf(tmp_path, frames):
             t = T0 + i * PERIOD
             ts = Timestamp()
             ts.FromNanoseconds(t)
-            w.write_message("/cam0/image", RawImage(timestamp=ts, frame_id="cam0", width=64, height=48, encoding="rgb8", step=192,
-                                                    data=fr.rgb.tobytes()), log_time=t, publish_time=t)
-            w.write_message("/cam0/depth", RawImage(timestamp=ts, frame_id="cam0", width=64, height=48, encoding="16UC1", step=128,
-                                                    data=np.rint(fr.depth * 1000).astype("<u2").tobytes()), log_time=t, publish_time=t)
-            w.write_message("/cam0/calibration", CameraCalibration(timestamp=ts, frame_id="cam0", width=64, height=48, K=fr.intrinsics.ravel().tolist()),
-                            log_time=t, publish_time=t)
+            w.write_message(
+                "/cam0/image",
+                RawImage(
+                    timestamp=ts, frame_id="cam0", width=64, height=48, encoding="rgb8", step=192, data=fr.rgb.tobytes()
+                ),
+                log_time=t,
+                publish_time=t,
+            )
+            w.write_message(
+                "/cam0/depth",
+                RawImage(
+                    timestamp=ts,
+                    frame_id="cam0",
+                    width=64,
+                    height=48,
+                    encoding="16UC1",
+                    step=128,
+                    data=np.rint(fr.depth * 1000).astype("<u2").tobytes(),
+                ),
+                log_time=t,
+                publish_time=t,
+            )
+            w.write_message(
+                "/cam0/calibration",
+                CameraCalibration(timestamp=ts, frame_id="cam0", width=64, height=48, K=fr.intrinsics.ravel().tolist()),
+                log_time=t,
+                publish_time=t,
+            )
             tr = FrameTransform(timestamp=ts, parent_frame_id="world", child_frame_id="cam0")
             tr.translation.x, tr.translation.y, tr.translation.z = fr.pose[:3, 3].tolist()
             tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w = matrix_to_quat(fr.pose[:3, :3]).tolist()
@@ -211,7 +288,8 @@ def test_real_nav2_mcap_has_no_images(tmp_path):
     res = ingest([NAV2], tmp_path / "ds")
     assert res.added == [] and res.failures == [
         f"no image topic in {NAV2}; topics: /amcl_pose (geometry_msgs/msg/PoseWithCovarianceStamped), /odom (nav_msgs/msg/Odometry), "
-        "/tf (tf2_msgs/msg/TFMessage), /tf_static (tf2_msgs/msg/TFMessage)"]
+        "/tf (tf2_msgs/msg/TFMessage), /tf_static (tf2_msgs/msg/TFMessage)"
+    ]
 
 
 # ----- bad input -------------------------------------------------------------------------------
@@ -222,7 +300,7 @@ def test_corrupt_mcap_chunk(tmp_path, frames):
     shutil.copy(NAV2, bad)
     data = bytearray(bad.read_bytes())
     mid = len(data) // 3
-    data[mid:mid + 64] = bytes(b ^ 0xFF for b in data[mid:mid + 64])
+    data[mid : mid + 64] = bytes(b ^ 0xFF for b in data[mid : mid + 64])
     bad.write_bytes(bytes(data))
     with pytest.raises(SourceError, match=r"nav2.mcap: damaged data after the start, in the chunk at byte 58: "):
         read_trajectory(str(bad), topic="/odom")
@@ -230,7 +308,7 @@ def test_corrupt_mcap_chunk(tmp_path, frames):
     write_ros2_mcap(good, frames)
     write_ros2_mcap(broken, frames)
     data = bytearray(broken.read_bytes())
-    data[len(data) // 2: len(data) // 2 + 64] = bytes(64)
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
     broken.write_bytes(bytes(data))
     res = ingest([broken, good], tmp_path / "ds", force=True)
     assert len(res.added) == 1 and len(res.failures) == 1 and res.failures[0].startswith(f"{broken}: ")

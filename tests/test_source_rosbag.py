@@ -1,6 +1,7 @@
 """rosbag source: bags written by the real rosbags writer (ROS 1, ROS 2 sqlite3 and mcap storage)
 hold rendered tabletop frames; the ingested dataset must match the renderer's ground truth.
-The real evo bags (no images) are read for their poses and tf; bad inputs are corrupted copies."""
+The real evo bags (no images) are read for their poses and tf; bad inputs are corrupted copies.
+"""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import pytest
 
 import datasets4d as d4d
 from datasets4d.errors import D4DError, SourceError
-from datasets4d.sources.ros_messages import (
+from datasets4d.sources.ros.messages import (
     TfTree,
     TransformRecord,
     decode_compressed_depth,
@@ -22,8 +23,8 @@ from datasets4d.sources.ros_messages import (
     encode_compressed_depth,
     synchronise,
 )
-from datasets4d.sources.rosbag import RosbagLog, read_tf, read_trajectory, trajectory_of_tf, write_tabletop_bag
-from datasets4d.sources.tabletop import render_episode
+from datasets4d.sources.ros.rosbag import RosbagLog, read_tf, read_trajectory, trajectory_of_tf, write_tabletop_bag
+from datasets4d.sources.synthetic.tabletop import render_episode
 
 EVO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bags" / "evo"
 FPS = 10.0
@@ -33,8 +34,10 @@ KEPT = [0, 1, 2, 4, 5]  # cam1 loses its frame 3, so the sync drops reference fr
 
 @pytest.fixture(scope="module")
 def rendered():
-    return {"cam0": list(render_episode(3, num_frames=6, width=64, height=48, fps=FPS).frames),
-            "cam1": list(render_episode(4, num_frames=6, width=64, height=48, fps=FPS).frames)}
+    return {
+        "cam0": list(render_episode(3, num_frames=6, width=64, height=48, fps=FPS).frames),
+        "cam1": list(render_episode(4, num_frames=6, width=64, height=48, fps=FPS).frames),
+    }
 
 
 def bag_path(tmp_path: Path, storage: str, name: str = "tt") -> str:
@@ -52,7 +55,9 @@ def mm(depth):
 @pytest.mark.parametrize("storage", ["ros1", "sqlite3", "mcap"])
 def test_bag_ingests_frame_exact(tmp_path, rendered, storage):
     path = bag_path(tmp_path, storage)
-    write_tabletop_bag(path, storage, rendered, FPS, encodings={"cam1": "bgr8"}, drop={"cam1": [3]}, compress=storage == "ros1")
+    write_tabletop_bag(
+        path, storage, rendered, FPS, encodings={"cam1": "bgr8"}, drop={"cam1": [3]}, compress=storage == "ros1"
+    )
     res = ingest([path], tmp_path / "ds")
     assert res.failures == [] and len(res.added) == 1
     ds = d4d.open_dataset(str(tmp_path / "ds"))
@@ -86,8 +91,14 @@ def test_bag_ingests_frame_exact(tmp_path, rendered, storage):
 
 def test_compressed_images_and_compressed_depth(tmp_path, rendered):
     path = bag_path(tmp_path, "sqlite3")
-    write_tabletop_bag(path, "sqlite3", rendered, FPS, encodings={"cam0": "png", "cam1": "jpeg"},
-                       depth_encodings={"cam0": "compressedDepth/32FC1", "cam1": "compressedDepth/16UC1"})
+    write_tabletop_bag(
+        path,
+        "sqlite3",
+        rendered,
+        FPS,
+        encodings={"cam0": "png", "cam1": "jpeg"},
+        depth_encodings={"cam0": "compressedDepth/32FC1", "cam1": "compressedDepth/16UC1"},
+    )
     res = ingest([path], tmp_path / "ds")
     assert res.failures == []
     ds = d4d.open_dataset(str(tmp_path / "ds"))
@@ -97,9 +108,9 @@ def test_compressed_images_and_compressed_depth(tmp_path, rendered):
     d0 = np.stack([f.depth for f in rendered["cam0"]])
     assert all(np.array_equal(w0["rgb"][i], f.rgb) for i, f in enumerate(rendered["cam0"]))  # png: lossless
     # inverse-depth quantisation (quantA = 100 * 101): one step is d^2 / quantA metres
-    assert np.all(np.abs(w0["depth"] - d0) <= d0 ** 2 / (100 * 101) + 0.0005 + 1e-6)
+    assert np.all(np.abs(w0["depth"] - d0) <= d0**2 / (100 * 101) + 0.0005 + 1e-6)
     mse = np.mean((w1["rgb"].astype(float) - np.stack([f.rgb for f in rendered["cam1"]])) ** 2)
-    assert 10 * np.log10(255 ** 2 / mse) > 28  # jpeg
+    assert 10 * np.log10(255**2 / mse) > 28  # jpeg
     assert np.abs(w1["depth"] - mm(np.stack([f.depth for f in rendered["cam1"]]))).max() <= 1e-6
     meta = json.loads(ds.episodes()[0]["meta"])
     assert meta["cameras"]["cam0"]["depth_encoding"] == "32FC1; compressedDepth png"
@@ -113,7 +124,9 @@ def test_compressed_depth_layout():
     assert back[0, 0] == 0 and back[1, 2] == 0  # invalid and beyond depth_max stay invalid
     assert np.allclose(back[depth > 0][:4], depth[(depth > 0) & (depth < 10)], rtol=2e-3)
     fmt16, data16 = encode_compressed_depth(depth, "16UC1")
-    assert np.array_equal(decode_compressed_depth(fmt16, np.frombuffer(data16, np.uint8)), np.clip(mm(depth), 0, 65.535))
+    assert np.array_equal(
+        decode_compressed_depth(fmt16, np.frombuffer(data16, np.uint8)), np.clip(mm(depth), 0, 65.535)
+    )
 
 
 def test_raw_image_encodings_and_row_padding():
@@ -124,7 +137,9 @@ def test_raw_image_encodings_and_row_padding():
     assert np.array_equal(decode_raw_image("bgr8", 2, 3, 9, rgb[..., ::-1].copy().ravel()), rgb)
     rgba = np.concatenate([rgb, np.full((2, 3, 1), 7, np.uint8)], axis=2)
     assert np.array_equal(decode_raw_image("rgba8", 2, 3, 12, rgba.ravel()), rgb)
-    assert np.array_equal(decode_raw_image("mono8", 2, 3, 3, rgb[..., 0].copy().ravel()), np.repeat(rgb[..., :1], 3, axis=2))
+    assert np.array_equal(
+        decode_raw_image("mono8", 2, 3, 3, rgb[..., 0].copy().ravel()), np.repeat(rgb[..., :1], 3, axis=2)
+    )
     be = np.array([[1000, 2500]], ">u2")
     assert np.allclose(decode_raw_image("16UC1", 1, 2, 4, be.view(np.uint8).ravel(), bigendian=True), [[1.0, 2.5]])
     f = np.array([[np.nan, 1.25, -1.0]], "<f4")
@@ -159,7 +174,9 @@ def test_synchronise_reports_drops():
 def test_topics_flag_picks_one_camera_and_tolerance(tmp_path, rendered):
     path = bag_path(tmp_path, "ros1")
     write_tabletop_bag(path, "ros1", rendered, FPS, drop={"cam1": [3]})
-    res = ingest([path], tmp_path / "ds", topics="/cam0/image_raw,/cam0/depth/image_raw,/cam0/camera_info", tolerance=0.01)
+    res = ingest(
+        [path], tmp_path / "ds", topics="/cam0/image_raw,/cam0/depth/image_raw,/cam0/camera_info", tolerance=0.01
+    )
     assert res.failures == []
     ep = d4d.open_dataset(str(tmp_path / "ds")).episodes()[0]
     meta = json.loads(ep["meta"])
@@ -179,8 +196,18 @@ def test_real_ros_example_bag_pose_topics():
         assert np.allclose(np.einsum("nij,nkj->nik", tr.poses[:, :3, :3], tr.poses[:, :3, :3]), np.eye(3), atol=1e-6)
     gt = read_trajectory(str(EVO / "ROS_example.bag"), topic="groundtruth").to_tum()
     assert gt[0, 0] == pytest.approx(1502792570.283404827)
-    assert np.allclose(gt[0, 1:], [-0.004899939787714927, -0.01775981455685227, -0.013755318406774505,
-                                   -0.0036862949370505883, -7.802442831383871e-05, 0.0010617464008890892, 0.9999926388911098])
+    assert np.allclose(
+        gt[0, 1:],
+        [
+            -0.004899939787714927,
+            -0.01775981455685227,
+            -0.013755318406774505,
+            -0.0036862949370505883,
+            -7.802442831383871e-05,
+            0.0010617464008890892,
+            0.9999926388911098,
+        ],
+    )
 
 
 def test_real_tf_example_ros1_and_ros2_agree():
@@ -190,7 +217,9 @@ def test_real_tf_example_ros1_and_ros2_agree():
     assert np.abs(a.poses - b.poses).max() == 0
     assert np.all(np.diff(a.times_ns) > 0) and np.allclose(a.poses[:, 2, 3], 0)  # a ground robot
     tree = read_tf(RosbagLog(str(EVO / "tf_example.bag")))
-    assert tree.parent == {"base_footprint": "odom", "base_link": "base_footprint"} and list(tree.static) == ["base_link"]
+    assert tree.parent == {"base_footprint": "odom", "base_link": "base_footprint"} and list(tree.static) == [
+        "base_link"
+    ]
 
 
 def test_real_nav2_mcap_camera_chain_through_rosbags():
@@ -204,8 +233,10 @@ def test_real_nav2_mcap_camera_chain_through_rosbags():
 def test_bags_without_images_are_skipped_with_one_message(tmp_path):
     res = ingest([EVO / "tf_example.bag", EVO / "ROS_example.bag", EVO / "tf_example_ros2"], tmp_path / "ds")
     assert res.added == [] and len(res.failures) == 3
-    assert res.failures[0] == (f"no image topic in {EVO / 'tf_example.bag'}; topics: /tf (tf2_msgs/msg/TFMessage), "
-                               "/tf_static (tf2_msgs/msg/TFMessage)")
+    assert res.failures[0] == (
+        f"no image topic in {EVO / 'tf_example.bag'}; topics: /tf (tf2_msgs/msg/TFMessage), "
+        "/tf_static (tf2_msgs/msg/TFMessage)"
+    )
     assert "ROS_example.bag; topics: ORB-SLAM (geometry_msgs/msg/PoseStamped)" in res.failures[1]
 
 
@@ -215,7 +246,7 @@ def test_bags_without_images_are_skipped_with_one_message(tmp_path):
 def flip_middle(path: Path, n: int = 64) -> None:
     data = bytearray(path.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + n] = bytes(b ^ 0xFF for b in data[mid:mid + n])
+    data[mid : mid + n] = bytes(b ^ 0xFF for b in data[mid : mid + n])
     path.write_bytes(bytes(data))
 
 
@@ -240,7 +271,9 @@ def test_corrupt_real_tf_bag_names_the_chunk(tmp_path):
     bad = tmp_path / "tf_example.bag"
     shutil.copy(EVO / "tf_example.bag", bad)
     flip_middle(bad)
-    with pytest.raises(SourceError, match=r"tf_example.bag: damaged data after .* in the chunk at byte \d+ \(topics /tf"):
+    with pytest.raises(
+        SourceError, match=r"tf_example.bag: damaged data after .* in the chunk at byte \d+ \(topics /tf"
+    ):
         read_trajectory(str(bad), parent="odom", child="base_link")
 
 
@@ -261,7 +294,8 @@ def test_unsupported_encoding(tmp_path, rendered, which):
     topic, enc = ("/cam1/image_raw", "yuv422") if which == "colour" else ("/cam0/depth/image_raw", "64FC1")
     assert res.added == [] and res.failures == [
         f"{path}: topic {topic} message 0 (log time +0.{'004' if which == 'colour' else '001'} s): pixel encoding {enc!r} is not supported "
-        "(supported: rgb8, bgr8, rgba8, bgra8, mono8, 8uc1, 8uc3, 16uc1, 32fc1)"]
+        "(supported: rgb8, bgr8, rgba8, bgra8, mono8, 8uc1, 8uc3, 16uc1, 32fc1)"
+    ]
     with pytest.raises(SourceError, match=enc):
         ingest([path], tmp_path / "ds", strict=True)
 
@@ -272,7 +306,8 @@ def test_camera_without_camera_info(tmp_path, rendered):
     res = ingest([path], tmp_path / "ds")
     assert res.added == [] and res.failures == [
         f"{path}: camera topic /cam1/image_raw has no CameraInfo (none in /cam1 or with frame_id 'cam1_optical_frame'); "
-        "pass --intrinsics fx,fy,cx,cy to use it anyway"]
+        "pass --intrinsics fx,fy,cx,cy to use it anyway"
+    ]
     K = rendered["cam1"][0].intrinsics
     res = ingest([path], tmp_path / "ds", intrinsics=f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}")
     assert len(res.added) == 1
@@ -283,16 +318,19 @@ def test_camera_without_camera_info(tmp_path, rendered):
 
 def test_image_that_fails_late_leaves_no_half_episode(tmp_path, rendered):
     """A PNG damaged in message 4 decodes fine in the first pass (which decodes message 0 only):
-    the episode fails after frames were written, and none of its rows may stay."""
+    the episode fails after frames were written, and none of its rows may stay.
+    """
     good, bad = bag_path(tmp_path, "sqlite3", "good"), bag_path(tmp_path, "sqlite3", "bad")
     for p, t0 in ((good, 1_700_000_000), (bad, 1_800_000_000)):
         write_tabletop_bag(p, "sqlite3", rendered, FPS, encodings={"cam0": "png"}, t0_ns=t0 * 10**9)
     db = next(Path(bad).glob("*.db3"))
     con = sqlite3.connect(db)
     topic_id = con.execute("select id from topics where name = '/cam0/image_raw/compressed'").fetchone()[0]
-    mid, blob = con.execute("select id, data from messages where topic_id = ? order by timestamp limit 1 offset 4", (topic_id,)).fetchone()
+    mid, blob = con.execute(
+        "select id, data from messages where topic_id = ? order by timestamp limit 1 offset 4", (topic_id,)
+    ).fetchone()
     blob = bytearray(blob)
-    blob[len(blob) // 2: len(blob) // 2 + 32] = bytes(32)
+    blob[len(blob) // 2 : len(blob) // 2 + 32] = bytes(32)
     con.execute("update messages set data = ? where id = ?", (bytes(blob), mid))
     con.commit()
     con.close()
@@ -309,7 +347,7 @@ def test_reingest_is_a_noop_and_cli_error_line(tmp_path, rendered, capsys):
     write_tabletop_bag(path, "ros1", rendered, FPS)
     assert len(ingest([path], tmp_path / "ds").added) == 1
     assert ingest([path], tmp_path / "ds").skipped_duplicates == 1
-    from datasets4d.cli import main
+    from datasets4d.cli.main import main
 
     rc = main(["ingest", str(EVO / "tf_example.bag"), "--into", str(tmp_path / "ds")])
     err = capsys.readouterr().err

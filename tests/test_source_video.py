@@ -11,12 +11,11 @@ import av
 import cv2
 import numpy as np
 import pytest
+from conftest import run_d4d
 
 import datasets4d as d4d
 from datasets4d.errors import SourceError
-from datasets4d.sources.video import VideoSource, file_sha256, probe_video
-
-from conftest import run_d4d
+from datasets4d.sources.video.source import VideoSource, file_sha256, probe_video
 
 BEDROOM = Path("video/sam2_bedroom/bedroom.mp4")
 LOSSLESS = {"rgb": {"codec": "png", "level": 1}}
@@ -29,8 +28,15 @@ def decode_all(path) -> tuple[list[np.ndarray], list[float]]:
     return [f.to_ndarray(format="rgb24") for f in frames], [float(f.time) for f in frames]
 
 
-def write_video(path: Path, frames: list[np.ndarray], codec: str, pts_ms: list[int] | None = None,
-                rotation: int | None = None, options: dict | None = None, fps: int = 30) -> Path:
+def write_video(
+    path: Path,
+    frames: list[np.ndarray],
+    codec: str,
+    pts_ms: list[int] | None = None,
+    rotation: int | None = None,
+    options: dict | None = None,
+    fps: int = 30,
+) -> Path:
     """Encode RGB frames with PyAV (time base 1 ms when explicit pts are given)."""
     with av.open(str(path), "w") as c:
         s = c.add_stream(codec, rate=fps, options=options or {})
@@ -73,7 +79,13 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 def test_bedroom_whole_file(bedroom_ds, shared_data):
     ds = d4d.open_dataset(bedroom_ds)
     ep = ds.episodes()[0]
-    assert (ep["num_frames"], ep["fps"], ep["cameras"], ep["widths"], ep["heights"]) == (200, 30.0, ["cam0"], [960], [540])
+    assert (ep["num_frames"], ep["fps"], ep["cameras"], ep["widths"], ep["heights"]) == (
+        200,
+        30.0,
+        ["cam0"],
+        [960],
+        [540],
+    )
     assert ep["embodiment"] == "human" and ep["action_dim"] == 0 and ep["state_dim"] == 0
     assert ep["source"] == "video" and ep["source_checksum"] == file_sha256(shared_data / BEDROOM)
     meta = json.loads(ep["meta"])
@@ -93,12 +105,15 @@ def test_reingest_is_noop_unless_forced(bedroom_ds, shared_data):
     assert len(d4d.open_dataset(bedroom_ds).episodes()) == 1
 
 
-@pytest.mark.parametrize("codec,suffix,options", [
-    ("libx264", ".mp4", {}),
-    ("libsvtav1", ".mp4", {"preset": "12"}),
-    ("libvpx-vp9", ".webm", {"deadline": "realtime", "cpu-used": "8"}),
-    ("libx265", ".mkv", {"x265-params": "log-level=none"}),
-])
+@pytest.mark.parametrize(
+    "codec,suffix,options",
+    [
+        ("libx264", ".mp4", {}),
+        ("libsvtav1", ".mp4", {"preset": "12"}),
+        ("libvpx-vp9", ".webm", {"deadline": "realtime", "cpu-used": "8"}),
+        ("libx265", ".mkv", {"x265-params": "log-level=none"}),
+    ],
+)
 def test_codecs_decode_exactly(tmp_path, small_frames, codec, suffix, options):
     path = write_video(tmp_path / f"clip{suffix}", small_frames, codec, options=options)
     res = d4d.ingest([str(path)], str(tmp_path / "ds"), columns=LOSSLESS, progress=False)
@@ -110,7 +125,14 @@ def test_codecs_decode_exactly(tmp_path, small_frames, codec, suffix, options):
     assert np.array_equal(win["rgb"], np.stack(ref))  # lossless storage: exactly what FFmpeg decodes
     np.testing.assert_allclose(win["timestamp"], np.array(times) - times[0])
     assert psnr(win["rgb"], np.stack(small_frames)) > 28  # and that is the picture that was encoded
-    assert json.loads(ds.episodes()[0]["meta"])["video"]["codec"] in {"h264", "libdav1d", "av1", "vp9", "libvpx-vp9", "hevc"}
+    assert json.loads(ds.episodes()[0]["meta"])["video"]["codec"] in {
+        "h264",
+        "libdav1d",
+        "av1",
+        "vp9",
+        "libvpx-vp9",
+        "hevc",
+    }
 
 
 def test_variable_frame_rate_timestamps_come_from_pts(tmp_path, small_frames):
@@ -137,7 +159,9 @@ def test_rotation_metadata_is_applied(tmp_path, small_frames):
     ok, bgr = cap.read()
     cap.release()
     assert ok and bgr.shape == got[0].shape
-    assert np.abs(bgr[..., ::-1].astype(int) - got[0]).mean() < 2  # same orientation (colour conversions differ slightly)
+    assert (
+        np.abs(bgr[..., ::-1].astype(int) - got[0]).mean() < 2
+    )  # same orientation (colour conversions differ slightly)
 
 
 def test_clips(bedroom_ds, shared_data, tmp_path):
@@ -219,16 +243,21 @@ def bad_files(shared_data, tmp_path_factory, small_frames) -> dict[str, Path]:
     return out
 
 
-@pytest.mark.parametrize("name,expect", [
-    ("cut30", "cannot read the container"),
-    ("cut2k", "cannot read the container"),
-    ("fast30", r"frame \d+ .*byte offset \d+"),
-    ("garbled", r"frame \d+ .*byte offset \d+"),
-])
+@pytest.mark.parametrize(
+    "name,expect",
+    [
+        ("cut30", "cannot read the container"),
+        ("cut2k", "cannot read the container"),
+        ("fast30", r"frame \d+ .*byte offset \d+"),
+        ("garbled", r"frame \d+ .*byte offset \d+"),
+    ],
+)
 def test_bad_file_is_skipped_whole_and_others_ingest(tmp_path, bad_files, name, expect):
     path = str(tmp_path / "ds")
     res = d4d.ingest([str(bad_files[name]), str(bad_files["good"])], path, progress=False)
-    assert len(res.failures) == 1 and str(bad_files[name]) in res.failures[0] and re.search(expect, res.failures[0]), res.failures
+    assert len(res.failures) == 1 and str(bad_files[name]) in res.failures[0] and re.search(expect, res.failures[0]), (
+        res.failures
+    )
     assert "\n" not in res.failures[0]
     ds = d4d.open_dataset(path)
     assert [e["name"] for e in ds.episodes()] == ["good"] and ds.num_frames == 12  # nothing of the bad file
@@ -248,8 +277,15 @@ def test_cli_skips_bad_file_or_fails_with_strict(tmp_path, bad_files):
     p = run_d4d("ingest", str(bad_files["cut30"]), str(bad_files["good"]), "--into", ds)
     assert p.returncode == 0 and "ingested 1 episode(s), 12 frames" in p.stdout
     assert p.stderr.count("skipped:") == 1 and "cut30.mp4" in p.stderr and "Traceback" not in p.stderr
-    p = run_d4d("ingest", str(bad_files["fast30"]), str(bad_files["good"]), "--into", str(tmp_path / "strict"), "--strict")
-    assert p.returncode == 1 and p.stderr.startswith("d4d: error: ") and "fast30.mp4" in p.stderr and "Traceback" not in p.stderr
+    p = run_d4d(
+        "ingest", str(bad_files["fast30"]), str(bad_files["good"]), "--into", str(tmp_path / "strict"), "--strict"
+    )
+    assert (
+        p.returncode == 1
+        and p.stderr.startswith("d4d: error: ")
+        and "fast30.mp4" in p.stderr
+        and "Traceback" not in p.stderr
+    )
 
 
 def test_clip_after_a_long_skip_seeks(shared_data):

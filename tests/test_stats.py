@@ -7,11 +7,11 @@ import json
 import lance
 import numpy as np
 import pytest
-
 from conftest import run_d4d
+
 from datasets4d import create_dataset, ingest, open_dataset
-from datasets4d.stats import QKEYS, QUANTILES, compute_stats, format_stats, lerobot_stats
-from datasets4d.summary import summaries_schema, summarize_annotation
+from datasets4d.summaries.stats import QKEYS, QUANTILES, compute_stats, format_stats, lerobot_stats
+from datasets4d.summaries.summary import summaries_schema, summarize_annotation
 
 URI = "synthetic://tabletop?episodes=3&frames=20&seed=4&size=96x64&gt=flow,sceneflow,mask"
 
@@ -106,8 +106,11 @@ def test_summaries_table_is_read(ds_path, tmp_path):
     half = [{"flow": f[::4, ::4] * 0.5} for f in fl]
     summary = summarize_annotation("flow", half)
     tbl = lance.write_dataset(
-        __import__("pyarrow").Table.from_pylist([{"episode": 0, "annotation": "flow.gt", "summary": json.dumps(summary)}],
-                                                 schema=summaries_schema()), str(copy / "summaries.lance"))
+        __import__("pyarrow").Table.from_pylist(
+            [{"episode": 0, "annotation": "flow.gt", "summary": json.dumps(summary)}], schema=summaries_schema()
+        ),
+        str(copy / "summaries.lance"),
+    )
     card = json.loads((copy / "dataset.json").read_text())
     card["tables"]["summaries"] = tbl.version
     (copy / "dataset.json").write_text(json.dumps(card))
@@ -119,9 +122,13 @@ def test_summaries_table_is_read(ds_path, tmp_path):
 
 def test_summarize_annotation_kinds():
     rng = np.random.default_rng(0)
-    depth = summarize_annotation("depth", [{"depth": np.where(rng.random((48, 64)) < 0.2, 0, 2.0).astype(np.float32)}] * 3)
+    depth = summarize_annotation(
+        "depth", [{"depth": np.where(rng.random((48, 64)) < 0.2, 0, 2.0).astype(np.float32)}] * 3
+    )
     assert depth["frames"] == 3 and depth["min_m"] == depth["max_m"] == 2.0 and 0.75 < depth["valid_fraction"] < 0.85
-    caps = summarize_annotation("caption", [{"caption": "Pick up the red cube"}] * 4 + [{"caption": b"place it in the box"}])
+    caps = summarize_annotation(
+        "caption", [{"caption": "Pick up the red cube"}] * 4 + [{"caption": b"place it in the box"}]
+    )
     assert caps["captions"] == 2 and caps["lengths"] == {"5": 2} and caps["words"]["the"] == 2
     still = summarize_annotation("flow", [{"flow": np.zeros((48, 64, 2), np.float32)}] * 2)
     assert still["motion_score"] == 0.0 and still["still_frames"] == 2
@@ -134,9 +141,16 @@ def test_lerobot_stats_layout(ds_path, shared_data):
     ref = json.loads((shared_data / "lerobot/so101_v30_novideo/meta/stats.json").read_text())
     for feature in ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"):
         assert set(st[feature]) == set(ref[feature]), feature
-    assert np.array(st["observation.images.cam0"]["mean"]).shape == np.array(ref["observation.images.top"]["mean"]).shape == (3, 1, 1)
+    assert (
+        np.array(st["observation.images.cam0"]["mean"]).shape
+        == np.array(ref["observation.images.top"]["mean"]).shape
+        == (3, 1, 1)
+    )
     assert st["observation.state"]["count"] == [60] and len(st["observation.state"]["q50"]) == 5
-    rgb = np.concatenate([ds.read_window(e, "cam0", 0, None, ["rgb"])["rgb"] for e in ds.episode_ids()]).reshape(-1, 3) / 255
+    rgb = (
+        np.concatenate([ds.read_window(e, "cam0", 0, None, ["rgb"])["rgb"] for e in ds.episode_ids()]).reshape(-1, 3)
+        / 255
+    )
     # ingest summarises the RGB it encodes (before the lossy codec): close to the decoded frames' statistics
     np.testing.assert_allclose(np.array(st["observation.images.cam0"]["mean"]).ravel(), rgb.mean(0), atol=0.01)
     assert st["frame_index"]["max"] == [19] and st["index"]["max"] == [59]
@@ -161,7 +175,7 @@ def test_stats_from_the_annotate_engine(tmp_path):
     """Summaries the annotate engine writes (thinned frames, one row per episode) feed stats and query."""
     import importlib.util
 
-    if importlib.util.find_spec("datasets4d.commands.annotate") is None:
+    if importlib.util.find_spec("datasets4d.cli.annotate") is None:
         pytest.skip("the annotate engine is not installed")
     ds_path = str(tmp_path / "ds")
     ingest(["synthetic://tabletop?episodes=2&frames=10&seed=3&size=96x64&gt=flow"], ds_path, progress=False)
@@ -176,8 +190,11 @@ def test_stats_from_the_annotate_engine(tmp_path):
     assert caps["count"] == 2  # caption.meta: one caption (the task) per episode
     assert set(dict(caps["top_words"])) <= {w for t in tasks for w in t.split()}
     assert st["coverage"]["caption"]["fraction"] == 1.0
-    from datasets4d.query import run_query
+    from datasets4d.analysis.query import run_query
 
-    _, rows = run_query(open_dataset(ds_path), "SELECT episode, motion_score FROM summaries WHERE annotation = 'flow.dis@medium' ORDER BY 1")
+    _, rows = run_query(
+        open_dataset(ds_path),
+        "SELECT episode, motion_score FROM summaries WHERE annotation = 'flow.dis@medium' ORDER BY 1",
+    )
     for e, score in rows:  # per-annotation score in the view; stats' per-episode score averages gt and dis
         assert score == pytest.approx(st["motion"]["scores"][str(e)], rel=0.3)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from datasets4d.sketch import MAX_BINS, QuantileSketch, VectorSketch
+from datasets4d.summaries.sketch import MAX_BINS, QuantileSketch, VectorSketch
 
 QS = np.array([0.0, 0.01, 0.1, 0.25, 0.5, 0.75, 0.9, 0.99, 1.0])
 
@@ -64,8 +64,15 @@ def test_never_averaging_quantiles():
     assert abs(merged.quantile(0.5)[0] - averaged) > 0.5
 
 
-@pytest.mark.parametrize("values", [np.full(50, 3.7), np.array([1e300, -1e300, 5.0]), np.array([1e-12, 2e-12, 3e-12]),
-                                    np.arange(1_000_000, dtype=float)])
+@pytest.mark.parametrize(
+    "values",
+    [
+        np.full(50, 3.7),
+        np.array([1e300, -1e300, 5.0]),
+        np.array([1e-12, 2e-12, 3e-12]),
+        np.arange(1_000_000, dtype=float),
+    ],
+)
 def test_edge_ranges(values):
     s = QuantileSketch.from_values(values)
     err = np.abs(s.quantile(QS) - np.quantile(values, QS))

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets4d.sources import tabletop as tt
+from datasets4d.sources.synthetic import tabletop as tt
 
 W, H, N = 160, 120, 6
 
@@ -49,15 +49,15 @@ def bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     if img.ndim == 3:
         a, b = a[..., None], b[..., None]
     img = img.astype(np.float64)
-    return ((1 - b) * ((1 - a) * img[v0, u0] + a * img[v0, u0 + 1])
-            + b * ((1 - a) * img[v0 + 1, u0] + a * img[v0 + 1, u0 + 1]))
+    return (1 - b) * ((1 - a) * img[v0, u0] + a * img[v0, u0 + 1]) + b * (
+        (1 - a) * img[v0 + 1, u0] + a * img[v0 + 1, u0 + 1]
+    )
 
 
 def surface_ids(scene: tt.TabletopScene, frame: tt.TabletopFrame) -> np.ndarray:
     """Per pixel: which face of which box is seen (object ids split further at box edges)."""
     u, v = pixel_grid(*frame.depth.shape)
-    hits = tt.cast_rays(tt.scene_primitives(scene, frame.timestamp), frame.intrinsics, frame.pose,
-                        u.ravel(), v.ravel())
+    hits = tt.cast_rays(tt.scene_primitives(scene, frame.timestamp), frame.intrinsics, frame.pose, u.ravel(), v.ravel())
     return (hits.prim * 6 + hits.face).astype(np.uint8).reshape(frame.depth.shape)
 
 
@@ -68,8 +68,9 @@ def single_object_neighbourhood(ids: np.ndarray) -> np.ndarray:
     return lo == hi
 
 
-def same_id_at_target(ids_t: np.ndarray, ids_t1: np.ndarray, u1: np.ndarray, v1: np.ndarray,
-                      valid: np.ndarray) -> np.ndarray:
+def same_id_at_target(
+    ids_t: np.ndarray, ids_t1: np.ndarray, u1: np.ndarray, v1: np.ndarray, valid: np.ndarray
+) -> np.ndarray:
     """True where all four bilinear neighbours of the flow target at t+1 have the source's id."""
     h, w = ids_t.shape
     u0 = np.clip(np.floor(np.nan_to_num(u1)).astype(int), 0, w - 2)
@@ -114,8 +115,19 @@ def test_determinism():
     b = list(tt.render_episode(7, num_frames=3, width=64, height=48).frames)
     c = list(tt.render_episode(8, num_frames=3, width=64, height=48).frames)
     for fa, fb in zip(a, b):
-        for name in ("rgb", "depth", "flow", "sceneflow", "object_id", "dynamic", "intrinsics",
-                     "pose", "state", "action", "object_poses"):
+        for name in (
+            "rgb",
+            "depth",
+            "flow",
+            "sceneflow",
+            "object_id",
+            "dynamic",
+            "intrinsics",
+            "pose",
+            "state",
+            "action",
+            "object_poses",
+        ):
             x, y = getattr(fa, name), getattr(fb, name)
             assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), name
     assert not np.array_equal(a[0].rgb, c[0].rgb)
@@ -136,9 +148,13 @@ def test_flow_warp_photometric(episode):
         u1, v1 = u + f0.flow[..., 0], v + f0.flow[..., 1]
         s0, s1 = surface_ids(ep.scene, f0), surface_ids(ep.scene, f1)
         mask = valid & single_object_neighbourhood(s0) & same_id_at_target(s0, s1, u1, v1, valid)
-        warped = cv2.remap(f1.rgb.astype(np.float32), np.nan_to_num(u1).astype(np.float32),
-                           np.nan_to_num(v1).astype(np.float32), cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
+        warped = cv2.remap(
+            f1.rgb.astype(np.float32),
+            np.nan_to_num(u1).astype(np.float32),
+            np.nan_to_num(v1).astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         errors.append(np.abs(warped - f0.rgb.astype(np.float32))[mask])
         # Same objects on both ends of valid flow: nearest pixel at t+1 carries the source id.
         nu = np.clip(np.rint(np.nan_to_num(u1)).astype(int), 0, W - 1)
@@ -146,8 +162,10 @@ def test_flow_warp_photometric(episode):
         inner = valid & single_object_neighbourhood(f0.object_id)
         assert (f1.object_id[nv, nu][inner] == f0.object_id[inner]).mean() > 0.99
     err = np.concatenate(errors)
-    print(f"photometric warp error: mean {err.mean():.3f}, median {np.median(err):.3f}, "
-          f"p95 {np.percentile(err, 95):.3f} grey levels over {err.size // 3} pixels")
+    print(
+        f"photometric warp error: mean {err.mean():.3f}, median {np.median(err):.3f}, "
+        f"p95 {np.percentile(err, 95):.3f} grey levels over {err.size // 3} pixels"
+    )
     assert err.size > 0.5 * (N - 1) * H * W * 3
     assert err.mean() < 1.0
 
@@ -159,10 +177,14 @@ def test_flow_is_exact_on_the_analytic_texture(episode):
     for f0, f1 in zip(frames[:-1], frames[1:]):
         valid = np.isfinite(f0.flow).all(-1)
         u1, v1 = (u + f0.flow[..., 0])[valid], (v + f0.flow[..., 1])[valid]
-        hits0 = tt.cast_rays(tt.scene_primitives(ep.scene, f0.timestamp), f0.intrinsics, f0.pose,
-                             u[valid], v[valid])
-        hits1 = tt.cast_rays(tt.scene_primitives(ep.scene, f1.timestamp), f1.intrinsics, f1.pose,
-                             u1.astype(np.float64), v1.astype(np.float64))
+        hits0 = tt.cast_rays(tt.scene_primitives(ep.scene, f0.timestamp), f0.intrinsics, f0.pose, u[valid], v[valid])
+        hits1 = tt.cast_rays(
+            tt.scene_primitives(ep.scene, f1.timestamp),
+            f1.intrinsics,
+            f1.pose,
+            u1.astype(np.float64),
+            v1.astype(np.float64),
+        )
         c0, c1 = tt.sample_texture(ep.scene, hits0), tt.sample_texture(ep.scene, hits1)
         assert (hits0.prim == hits1.prim).mean() > 0.999  # float32 flow may cross an edge
         same = hits0.prim == hits1.prim
@@ -232,7 +254,7 @@ def test_flow_and_occlusion_from_body_poses(episode):
 
 
 def test_sceneflow_matches_depth_and_flow(episode):
-    """sceneflow = D_{t+1}(p') K^-1 [p', 1] - D_t(p) K^-1 [p, 1] with p' = p + flow."""
+    """Sceneflow = D_{t+1}(p') K^-1 [p', 1] - D_t(p) K^-1 [p, 1] with p' = p + flow."""
     ep, frames = episode
     u, v = pixel_grid(H, W)
     errors = []
@@ -250,8 +272,10 @@ def test_sceneflow_matches_depth_and_flow(episode):
         assert np.abs(K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2] - u1[valid]).max() < 1e-3
         assert np.abs(K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2] - v1[valid]).max() < 1e-3
     err = np.concatenate(errors)
-    print(f"scene flow vs depth+flow: median {1e3 * np.median(err):.4f} mm, "
-          f"p95 {1e3 * np.percentile(err, 95):.4f} mm, max {1e3 * err.max():.3f} mm")
+    print(
+        f"scene flow vs depth+flow: median {1e3 * np.median(err):.4f} mm, "
+        f"p95 {1e3 * np.percentile(err, 95):.4f} mm, max {1e3 * err.max():.3f} mm"
+    )
     assert np.median(err) < 1e-3 and np.percentile(err, 95) < 5e-3
 
 
@@ -272,13 +296,14 @@ def test_depth_lies_on_scene_surfaces(episode):
         dist = np.full(len(ids), np.inf)
         for k, obj in enumerate(ep.scene.prim_object_id):
             sel = ids == obj
-            dist[sel] = np.minimum(dist[sel], box_distance(world[sel], prims.centers[k],
-                                                           prims.rotations[k], prims.half[k]))
+            dist[sel] = np.minimum(
+                dist[sel], box_distance(world[sel], prims.centers[k], prims.rotations[k], prims.half[k])
+            )
         assert dist.max() < 1e-5
-        table_top = (ids == 0) & (np.abs(world[:, 0]) < 0.79) & (np.abs(world[:, 1]) < 0.59) \
-            & (world[:, 2] > -0.1)
-        assert table_top.mean() > 0.3 and np.abs(world[table_top, 2] - tt.TABLE_CENTER[2]
-                                                 - tt.TABLE_HALF[2]).max() < 1e-5
+        table_top = (ids == 0) & (np.abs(world[:, 0]) < 0.79) & (np.abs(world[:, 1]) < 0.59) & (world[:, 2] > -0.1)
+        assert (
+            table_top.mean() > 0.3 and np.abs(world[table_top, 2] - tt.TABLE_CENTER[2] - tt.TABLE_HALF[2]).max() < 1e-5
+        )
         # Object poses in the frame match the analytic scene: object i rests on the table.
         for i in range(ep.scene.num_objects):
             assert f.object_poses[i, 2, 3] == pytest.approx(ep.scene.object_half[i, 2])

@@ -32,7 +32,7 @@ torch.distributed.destroy_process_group()
 
 
 def _ingested(tmp_path_factory) -> str:
-    from datasets4d import ingest
+    from datasets4d.engine import ingest
 
     path = tmp_path_factory.getbasetemp() / "trainers-train"
     if not (path / "dataset.json").exists():
@@ -44,8 +44,17 @@ def test_two_process_gloo_ddp_with_rank_partitioning(tmp_path_factory, tmp_path)
     data = _ingested(tmp_path_factory)
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script),
-           data, str(tmp_path / "run"), str(tmp_path / "report")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        str(script),
+        data,
+        str(tmp_path / "run"),
+        str(tmp_path / "report"),
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     r0, r1 = (json.loads((tmp_path / f"report.{r}.json").read_text()) for r in (0, 1))

@@ -9,13 +9,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import NO_FLOW_URI, ingested
 
 from trainers.checkpoint import load_checkpoint
 from trainers.config import load_config, tiny_config
 from trainers.errors import CheckpointError, ConfigError, MissingModality, TrainingDiverged
 from trainers.loop import train
-
-from conftest import NO_FLOW_URI, ingested
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,8 +45,11 @@ def _records(run: Path) -> list[dict]:
 
 def test_world_model_resume_is_bit_identical(train_ds, tmp_path):
     # 40 steps cross two phase boundaries (15, 25) and an epoch boundary (33 batches per epoch)
-    phases = [{"name": "branch_adaptation", "steps": 15, "train": "branches"},
-              {"name": "joint_attention", "steps": 10, "train": "joint"}, {"name": "full", "steps": None, "train": "all"}]
+    phases = [
+        {"name": "branch_adaptation", "steps": 15, "train": "branches"},
+        {"name": "joint_attention", "steps": 10, "train": "joint"},
+        {"name": "full", "steps": None, "train": "all"},
+    ]
     cfg = lambda steps: tiny_config("world-model", steps=steps, ckpt_every=7, model__blocks=2, model__phases=phases)
     straight = train(cfg(40), train_ds, tmp_path / "straight", progress=False)
     first = train(cfg(20), train_ds, tmp_path / "split", progress=False)
@@ -66,7 +68,9 @@ def test_policy_resume_is_bit_identical_with_loader_workers(train_ds, tmp_path):
     cfg = lambda steps, workers: tiny_config("policy", steps=steps, ckpt_every=5, data__num_workers=workers)
     straight = train(cfg(24, 0), train_ds, tmp_path / "straight", progress=False)
     first = train(cfg(12, 0), train_ds, tmp_path / "split", progress=False)
-    second = train(cfg(24, 2), train_ds, tmp_path / "split", resume=True, progress=False)  # workers do not change batches
+    second = train(
+        cfg(24, 2), train_ds, tmp_path / "split", resume=True, progress=False
+    )  # workers do not change batches
     assert straight.losses == first.losses + second.losses
     a = load_checkpoint(tmp_path / "straight" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
@@ -96,7 +100,9 @@ train(tiny_config("policy", steps=30, ckpt_every=10), sys.argv[1], sys.argv[2], 
 
 def test_kill_during_checkpoint_write_keeps_the_last_good_one(train_ds, tmp_path):
     run = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-c", KILL_SCRIPT, train_ds, str(run)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", KILL_SCRIPT, train_ds, str(run)], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == -9, proc.stderr
     ckdir = run / "checkpoints"
     assert list(ckdir.glob(".last.pt.tmp.*")), "the killed write should have left its temporary file"
@@ -123,28 +129,49 @@ def test_nan_loss_stops_with_a_clear_message(train_ds, tmp_path):
 def test_checkpoint_from_another_config_is_refused(train_ds, tmp_path):
     train(tiny_config("world-model", steps=2, model__blocks=2), train_ds, tmp_path / "run", progress=False)
     with pytest.raises(CheckpointError, match=r"another config \(model.blocks: 2 -> 3"):
-        train(tiny_config("world-model", steps=4, model__blocks=3), train_ds, tmp_path / "run", resume=True, progress=False)
+        train(
+            tiny_config("world-model", steps=4, model__blocks=3),
+            train_ds,
+            tmp_path / "run",
+            resume=True,
+            progress=False,
+        )
     with pytest.raises(CheckpointError, match="world-model checkpoint, cannot resume policy"):
         train(tiny_config("policy", steps=4), train_ds, tmp_path / "run", resume=True, progress=False)
     with pytest.raises(CheckpointError, match="already holds a run"):
         train(tiny_config("world-model", steps=4, model__blocks=2), train_ds, tmp_path / "run", progress=False)
     # more steps and other logging intervals are the same run: resuming is fine
-    res = train(tiny_config("world-model", steps=3, model__blocks=2, log_every=5), train_ds, tmp_path / "run", resume=True, progress=False)
+    res = train(
+        tiny_config("world-model", steps=3, model__blocks=2, log_every=5),
+        train_ds,
+        tmp_path / "run",
+        resume=True,
+        progress=False,
+    )
     assert res.step == 3 and len(res.losses) == 1
 
 
 def test_dataset_lacking_a_modality_is_named(tmp_path_factory, tmp_path):
     no_flow = ingested(tmp_path_factory, "noflow", NO_FLOW_URI)
-    with pytest.raises(MissingModality, match=r"world-model config \(model.branches=\['rgb', 'depth', 'flow'\]\).*flow"):
+    with pytest.raises(
+        MissingModality, match=r"world-model config \(model.branches=\['rgb', 'depth', 'flow'\]\).*flow"
+    ):
         train(tiny_config("world-model", steps=2), no_flow, tmp_path / "wm", progress=False)
     with pytest.raises(MissingModality, match=r"model.inputs=\['rgb', 'flow'\].*flow"):
         train(tiny_config("policy", steps=2, model__inputs=["rgb", "flow"]), no_flow, tmp_path / "p", progress=False)
-    res = train(tiny_config("policy", steps=2, data__batch_size=2, model__inputs=["rgb", "depth"]), no_flow, tmp_path / "ok", progress=False)
+    res = train(
+        tiny_config("policy", steps=2, data__batch_size=2, model__inputs=["rgb", "depth"]),
+        no_flow,
+        tmp_path / "ok",
+        progress=False,
+    )
     assert res.step == 2
 
 
 def test_config_files_json_and_yaml(tmp_path):
-    (tmp_path / "wm.yaml").write_text("kind: world-model\nsteps: 7\nmodel:\n  dim: 32\n  heads: 2\ndata:\n  batch_size: 3\n")
+    (tmp_path / "wm.yaml").write_text(
+        "kind: world-model\nsteps: 7\nmodel:\n  dim: 32\n  heads: 2\ndata:\n  batch_size: 3\n"
+    )
     cfg = load_config(tmp_path / "wm.yaml")
     assert (cfg.steps, cfg.model.dim, cfg.data.batch_size, cfg.model.joint_every) == (7, 32, 3, 2)
     assert [p.train for p in cfg.model.phases] == ["branches", "joint", "all"]  # the three-phase default

@@ -12,7 +12,6 @@ from trainers.config import PolicyConfig, tiny_config
 from trainers.evaluate import evaluate_policy
 from trainers.loop import load_policy, load_world_model, train
 
-
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
@@ -46,8 +45,16 @@ def test_policy_on_frozen_world_model_features(train_ds, tmp_path):
     wm_cfg = tiny_config("world-model", steps=6, model__phases=[{"name": "full", "steps": None, "train": "all"}])
     train(wm_cfg, train_ds, tmp_path / "wm", progress=False)
     frozen = {k: v.clone() for k, v in load_world_model(tmp_path / "wm").state_dict().items()}
-    cfg = tiny_config("policy", steps=40, data__clip_len=2, data__flow_scale=4.0, model__inputs=["rgb", "depth", "flow"],
-                      model__backbone="world_model", model__world_model=str(tmp_path / "wm"), model__feature_block=1)
+    cfg = tiny_config(
+        "policy",
+        steps=40,
+        data__clip_len=2,
+        data__flow_scale=4.0,
+        model__inputs=["rgb", "depth", "flow"],
+        model__backbone="world_model",
+        model__world_model=str(tmp_path / "wm"),
+        model__feature_block=1,
+    )
     res = train(cfg, train_ds, tmp_path / "policy", progress=False)
     assert all(math.isfinite(x) for x in res.losses)
     assert np.mean(res.losses[-10:]) < np.mean(res.losses[:10])

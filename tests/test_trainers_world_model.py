@@ -1,5 +1,6 @@
 """World-model trainer: loss falls on real synthetic datasets through the real loaders, the model's parts
-behave as specified (3D RoPE, joint attention, branch dropout, phases), geometry distillation."""
+behave as specified (3D RoPE, joint attention, branch dropout, phases), geometry distillation.
+"""
 
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ from trainers.data import flow_slots
 from trainers.loop import load_world_model, train
 from trainers.text import HashedTextEmbedding, caption_ids
 from trainers.world_model import TriBranchWorldModel
-
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -43,7 +43,9 @@ def test_loss_falls_through_three_phases_and_evaluates(train_ds, held_out_ds, tm
 
     assert changed["joint_attention"] and all(n.startswith("joint.") for n in changed["joint_attention"])
     assert not any(n.startswith("joint.") for n in changed["branch_adaptation"])
-    assert any(n.startswith("joint.") for n in changed["full_finetune"]) and any(n.startswith("blocks.") for n in changed["full_finetune"])
+    assert any(n.startswith("joint.") for n in changed["full_finetune"]) and any(
+        n.startswith("blocks.") for n in changed["full_finetune"]
+    )
 
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == list(range(1, 201))
@@ -60,9 +62,13 @@ def test_loss_falls_through_three_phases_and_evaluates(train_ds, held_out_ds, tm
 
 
 def test_geometry_distillation_trains_and_head_is_dropped(train_ds, tmp_path):
-    cfg = tiny_config("world-model", steps=80, model__branches=["rgb"],
-                      model__geometry={"enabled": True, "block": 1, "targets": ["depth", "flow", "pose"]},
-                      model__phases=[{"name": "full", "steps": None, "train": "all"}])
+    cfg = tiny_config(
+        "world-model",
+        steps=80,
+        model__branches=["rgb"],
+        model__geometry={"enabled": True, "block": 1, "targets": ["depth", "flow", "pose"]},
+        model__phases=[{"name": "full", "steps": None, "train": "all"}],
+    )
     assert cfg.modalities() == ["rgb", "depth", "flow", "pose", "caption"]
     res = train(cfg, train_ds, tmp_path / "gem", progress=False)
     records = [json.loads(line) for line in (tmp_path / "gem" / "metrics.jsonl").read_text().splitlines()]

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import run_d4d
+
 from datasets4d import ingest, open_dataset
-from datasets4d.view import derive_sceneflow, write_recording
+from datasets4d.analysis.view import derive_sceneflow, write_recording
 
 URI = "synthetic://tabletop?episodes=2&frames=8&seed=6&size=96x64&gt=flow,sceneflow"
 
@@ -32,8 +32,19 @@ def test_recording_reads_back_with_every_entity(ds_path, tmp_path):
     assert out.stat().st_size > 50_000
     chunks = _chunks(out)
     paths = {c.entity_path for c in chunks}
-    want = {"/world/cam0", "/world/cam0/image", "/world/cam0/image/rgb", "/world/cam0/image/depth", "/flow/cam0",
-            "/world/cam0/sceneflow/points", "/world/cam0/sceneflow/motion", "/world/trajectory/cam0", "/action", "/state", "/task"}
+    want = {
+        "/world/cam0",
+        "/world/cam0/image",
+        "/world/cam0/image/rgb",
+        "/world/cam0/image/depth",
+        "/flow/cam0",
+        "/world/cam0/sceneflow/points",
+        "/world/cam0/sceneflow/motion",
+        "/world/trajectory/cam0",
+        "/action",
+        "/state",
+        "/task",
+    }
     assert want <= paths, want - paths
     rows = {p: sum(c.num_rows for c in chunks if c.entity_path == p) for p in want}
     assert rows["/world/cam0/image/rgb"] == 8 and rows["/action"] == 8

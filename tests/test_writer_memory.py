@@ -10,7 +10,7 @@ SCRIPT = r"""
 import json, resource, sys
 import numpy as np
 import datasets4d as d4d
-from datasets4d.sources.base import EpisodeData, FrameData
+from datasets4d.format.records import EpisodeData, FrameData
 
 path, n = sys.argv[1], int(sys.argv[2])
 ds = d4d.create_dataset(path, columns={"rgb": {"codec": "png", "level": 1}})
@@ -29,7 +29,12 @@ print(json.dumps({"grew_mb": (after - before) / 1024, "frames": d4d.open_dataset
 def test_long_episode_memory_is_bounded(tmp_path):
     runs = {}
     for n in (300, 3000):  # ~17 MB and ~170 MB of encoded frames
-        out = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path / f"ds{n}"), str(n)], capture_output=True, text=True, timeout=300)
+        out = subprocess.run(
+            [sys.executable, "-c", SCRIPT, str(tmp_path / f"ds{n}"), str(n)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert out.returncode == 0, out.stderr
         runs[n] = json.loads(out.stdout.strip().splitlines()[-1])
         assert runs[n]["frames"] == n

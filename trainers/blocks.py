@@ -86,11 +86,14 @@ class RoPE3D(nn.Module):
         if key not in self._cache:
             dt, dh, dw = self.split
             at, ah, aw = self._axis(T, dt, device), self._axis(h, dh, device), self._axis(w, dw, device)
-            ang = torch.cat([
-                at[:, None, None].expand(T, h, w, -1),
-                ah[None, :, None].expand(T, h, w, -1),
-                aw[None, None, :].expand(T, h, w, -1),
-            ], dim=-1).reshape(T * h * w, -1)
+            ang = torch.cat(
+                [
+                    at[:, None, None].expand(T, h, w, -1),
+                    ah[None, :, None].expand(T, h, w, -1),
+                    aw[None, None, :].expand(T, h, w, -1),
+                ],
+                dim=-1,
+            ).reshape(T * h * w, -1)
             self._cache[key] = (ang.cos(), ang.sin())
         return self._cache[key]
 
@@ -170,7 +173,9 @@ class JointAttention(nn.Module):
         B, L, D = t.shape
         return t.reshape(B, L, self.heads, D // self.heads).transpose(1, 2)
 
-    def forward(self, hs: dict[str, torch.Tensor], cond: torch.Tensor, rope, keep: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def forward(
+        self, hs: dict[str, torch.Tensor], cond: torch.Tensor, rope, keep: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
         mods = {b: self.ada[b](F.silu(cond)).chunk(3, dim=-1) for b in self.branches}
         normed = {b: modulate(self.norm(hs[b]), mods[b][0], mods[b][1]) for b in self.branches}
         keys, values = {}, {}

@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 import torch
 
-from .errors import CheckpointError
+from trainers.errors import CheckpointError
 
 FORMAT = "datasets4d-trainer-checkpoint"
 VERSION = 1
@@ -66,11 +66,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated / foreign files
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+        ) from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a datasets4d trainer checkpoint")
     if state.get("version") != VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {state.get('version')}, this trainer reads version {VERSION}")
+        raise CheckpointError(
+            f"{path}: checkpoint version {state.get('version')}, this trainer reads version {VERSION}"
+        )
     return state
 
 
@@ -86,7 +90,11 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
 def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
     """Dotted keys whose values differ between two config dicts, as 'key: saved -> current'."""
     a, b = _flatten(saved), _flatten(current)
-    return [f"{k}: {a.get(k, '(absent)')!r} -> {b.get(k, '(absent)')!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return [
+        f"{k}: {a.get(k, '(absent)')!r} -> {b.get(k, '(absent)')!r}"
+        for k in sorted(set(a) | set(b))
+        if a.get(k) != b.get(k)
+    ]
 
 
 def check_compatible(path: str | Path, state: Mapping[str, Any], kind: str, fingerprint: Mapping[str, Any]) -> None:
@@ -96,5 +104,7 @@ def check_compatible(path: str | Path, state: Mapping[str, Any], kind: str, fing
     diff = config_differences(state.get("fingerprint_config", {}), fingerprint)
     if diff:
         more = f" (+{len(diff) - 3} more)" if len(diff) > 3 else ""
-        raise CheckpointError(f"{path}: written by another config ({'; '.join(diff[:3])}{more}); "
-                              "resume with the checkpoint's config or train into a new --out folder")
+        raise CheckpointError(
+            f"{path}: written by another config ({'; '.join(diff[:3])}{more}); "
+            "resume with the checkpoint's config or train into a new --out folder"
+        )

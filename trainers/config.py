@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import ConfigError
+from trainers.errors import ConfigError
 
 KINDS = ("world-model", "policy")
 BRANCHES = ("rgb", "depth", "flow")
@@ -85,11 +85,13 @@ class WorldModelConfig:
     time_mean: float = -0.8  # s = sigmoid(N(time_mean, time_std)): more weight on noisy times
     time_std: float = 0.8
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
-    phases: list[PhaseConfig] = field(default_factory=lambda: [
-        PhaseConfig("branch_adaptation", 2000, "branches"),
-        PhaseConfig("joint_attention", 2000, "joint"),
-        PhaseConfig("full_finetune", None, "all"),
-    ])
+    phases: list[PhaseConfig] = field(
+        default_factory=lambda: [
+            PhaseConfig("branch_adaptation", 2000, "branches"),
+            PhaseConfig("joint_attention", 2000, "joint"),
+            PhaseConfig("full_finetune", None, "all"),
+        ]
+    )
 
 
 @dataclass
@@ -233,8 +235,12 @@ def merge(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_config(path: str | Path | None, kind: str | None = None, overrides: Mapping[str, Any] | None = None,
-                base: Mapping[str, Any] | None = None) -> TrainConfig:
+def load_config(
+    path: str | Path | None,
+    kind: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    base: Mapping[str, Any] | None = None,
+) -> TrainConfig:
     """Read a JSON or YAML config file (None: defaults) over `base`, apply overrides, validate.
 
     overrides: merged last (e.g. {"steps": 500, "model": {"backbone": "world_model"}}); None values are ignored.
@@ -260,7 +266,9 @@ def _parse(text: str, path: Path) -> dict[str, Any]:
         try:
             import yaml
         except ImportError:
-            raise ConfigError(f"{path}: YAML configs need PyYAML (pip install pyyaml), or write the config as JSON") from None
+            raise ConfigError(
+                f"{path}: YAML configs need PyYAML (pip install pyyaml), or write the config as JSON"
+            ) from None
         try:
             raw = yaml.safe_load(text)
         except yaml.YAMLError as e:
@@ -332,7 +340,7 @@ def _validate_world_model(m: WorldModelConfig, d: DataConfig, bad) -> None:
     g = m.geometry
     if g.enabled:
         if m.branches != ["rgb"]:
-            bad("geometry distillation (GEM-4D) uses one RGB branch: set model.branches to [\"rgb\"]")
+            bad('geometry distillation (GEM-4D) uses one RGB branch: set model.branches to ["rgb"]')
         if not g.targets or any(t not in GEOMETRY_TARGETS for t in g.targets):
             bad(f"model.geometry.targets must be a non-empty subset of {', '.join(GEOMETRY_TARGETS)}")
         if not 0 <= g.block < m.blocks:
@@ -365,18 +373,33 @@ def tiny_raw(kind: str) -> dict[str, Any]:
     """The CPU-sized configuration (48x32 inputs, few frames) as a dict: tests, the demo, benchmarks."""
     if kind == "world-model":
         return {
-            "kind": kind, "steps": 200, "log_every": 1, "ckpt_every": 100,
+            "kind": kind,
+            "steps": 200,
+            "log_every": 1,
+            "ckpt_every": 100,
             "data": {"clip_len": 3, "size": [32, 48], "batch_size": 4, "flow_scale": 4.0},
-            "model": {"dim": 48, "blocks": 4, "heads": 4, "patch": 8, "joint_every": 2,
-                      "text_buckets": 512, "sample_steps": 4,
-                      "phases": [{"name": "branch_adaptation", "steps": 60, "train": "branches"},
-                                 {"name": "joint_attention", "steps": 40, "train": "joint"},
-                                 {"name": "full_finetune", "steps": None, "train": "all"}]},
+            "model": {
+                "dim": 48,
+                "blocks": 4,
+                "heads": 4,
+                "patch": 8,
+                "joint_every": 2,
+                "text_buckets": 512,
+                "sample_steps": 4,
+                "phases": [
+                    {"name": "branch_adaptation", "steps": 60, "train": "branches"},
+                    {"name": "joint_attention", "steps": 40, "train": "joint"},
+                    {"name": "full_finetune", "steps": None, "train": "all"},
+                ],
+            },
             "optim": {"lr": 2e-3, "warmup_steps": 10},
         }
     if kind == "policy":
         return {
-            "kind": kind, "steps": 200, "log_every": 1, "ckpt_every": 100,
+            "kind": kind,
+            "steps": 200,
+            "log_every": 1,
+            "ckpt_every": 100,
             "data": {"clip_len": 2, "size": [32, 48], "batch_size": 8, "flow_scale": 0.25},
             "model": {"inputs": ["rgb"], "hidden": 128, "cnn_channels": [8, 16, 32]},
             "optim": {"lr": 1e-3, "warmup_steps": 10},

@@ -14,8 +14,8 @@ from typing import Any
 
 import torch
 
-from .config import TrainConfig
-from .errors import MissingModality, TrainerError
+from trainers.config import TrainConfig
+from trainers.errors import MissingModality, TrainerError
 
 CHANNELS = {"rgb": 3, "depth": 1, "flow": 2}
 # the loaders' key names (loaders/README): one place to adapt if they change
@@ -30,9 +30,17 @@ def _why(cfg: TrainConfig) -> str:
     return f"model.inputs={cfg.model.inputs}"  # type: ignore[union-attr]
 
 
-def make_loader(uri: str, cfg: TrainConfig, *, episodes: list[int] | None = None, shuffle: bool = True,
-                drop_last: bool = True, state: dict | None = None, num_workers: int | None = None,
-                modalities: list[str] | None = None):
+def make_loader(
+    uri: str,
+    cfg: TrainConfig,
+    *,
+    episodes: list[int] | None = None,
+    shuffle: bool = True,
+    drop_last: bool = True,
+    state: dict | None = None,
+    num_workers: int | None = None,
+    modalities: list[str] | None = None,
+):
     """The loaders.ClipLoader this config trains (or evaluates) on; MissingModality names what is absent.
 
     modalities: read only these instead of the config's (e.g. vectors for statistics).
@@ -47,8 +55,17 @@ def make_loader(uri: str, cfg: TrainConfig, *, episodes: list[int] | None = None
     if d.size is not None and any(m in mods for m in ("rgb", "depth", "flow")):
         options["transforms"] = [Resize(int(d.size[0]), int(d.size[1]))]
     try:
-        ds = ClipDataset(uri, modalities=tuple(mods), clip_len=d.clip_len, frame_step=d.frame_step,
-                         cameras=d.cameras, seed=d.seed, batch_size=d.batch_size, drop_last=drop_last, **options)
+        ds = ClipDataset(
+            uri,
+            modalities=tuple(mods),
+            clip_len=d.clip_len,
+            frame_step=d.frame_step,
+            cameras=d.cameras,
+            seed=d.seed,
+            batch_size=d.batch_size,
+            drop_last=drop_last,
+            **options,
+        )
     except ModalityError as e:
         raise MissingModality(f"the {cfg.kind} config ({_why(cfg)}) needs modalities the dataset lacks: {e}") from None
     except LoaderError as e:

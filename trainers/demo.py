@@ -14,8 +14,8 @@ def run_trainers_demo(dataset: str, out: str | Path, steps: int = 20, label: str
     """
     import torch
 
-    from .config import tiny_config
-    from .loop import CHECKPOINT, train
+    from trainers.config import tiny_config
+    from trainers.loop import CHECKPOINT, train
 
     out = Path(out)
     summary: dict[str, Any] = {}
@@ -31,8 +31,12 @@ def run_trainers_demo(dataset: str, out: str | Path, steps: int = 20, label: str
             losses = res.losses
             trend = f"loss {losses[0]:.3f} -> {losses[-1]:.3f}" if losses else "already trained"
             print(f"{label} train {kind:<11} {steps} steps ({trend}), {time.time() - t0:.1f} s -> {run}")
-            summary[kind] = {"run": str(run), "steps": res.step, "first_loss": losses[0] if losses else None,
-                             "last_loss": losses[-1] if losses else None}
+            summary[kind] = {
+                "run": str(run),
+                "steps": res.step,
+                "first_loss": losses[0] if losses else None,
+                "last_loss": losses[-1] if losses else None,
+            }
     finally:
         torch.set_num_threads(threads)
     return summary

@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import TrainConfig
-from .data import depth_from_model, make_loader, prepare_policy, prepare_world_model, rgb_from_model
+from trainers.config import TrainConfig
+from trainers.data import depth_from_model, make_loader, prepare_policy, prepare_world_model, rgb_from_model
 
 
 def psnr_sum(pred: torch.Tensor, true: torch.Tensor) -> tuple[float, int]:
@@ -30,7 +30,7 @@ def ssim_sum(pred: torch.Tensor, true: torch.Tensor, window: int = 11, sigma: fl
     """Sum over images of SSIM (Wang et al. 2004, Gaussian window, per channel then averaged), and N."""
     win = min(window, pred.shape[-1], pred.shape[-2])
     g = torch.exp(-((torch.arange(win, dtype=torch.float32, device=pred.device) - (win - 1) / 2) ** 2) / (2 * sigma**2))
-    g = (g / g.sum())
+    g = g / g.sum()
     k = (g[:, None] * g[None, :]).expand(pred.shape[1], 1, win, win)
     c1, c2 = 0.01**2, 0.03**2
 
@@ -75,9 +75,16 @@ def _batches(cfg: TrainConfig, uri: str, episodes: list[int] | None, max_batches
 
 
 @torch.no_grad()
-def evaluate_world_model(model: nn.Module, cfg: TrainConfig, uri: str, episodes: list[int] | None = None,
-                         max_batches: int | None = None, steps: int | None = None, seed: int = 0,
-                         device: torch.device | str = "cpu") -> dict[str, float]:
+def evaluate_world_model(
+    model: nn.Module,
+    cfg: TrainConfig,
+    uri: str,
+    episodes: list[int] | None = None,
+    max_batches: int | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+) -> dict[str, float]:
     """Generation quality on held-out clips (see module docstring); keys rgb_psnr, rgb_ssim, depth_absrel, ..."""
     device = torch.device(device)
     model.eval()
@@ -116,12 +123,21 @@ def evaluate_world_model(model: nn.Module, cfg: TrainConfig, uri: str, episodes:
 
 
 @torch.no_grad()
-def evaluate_policy(model: nn.Module, cfg: TrainConfig, uri: str, episodes: list[int] | None = None,
-                    max_batches: int | None = None, steps: int | None = None, seed: int = 0,
-                    device: torch.device | str = "cpu", samples: int = 8) -> dict[str, float]:
+def evaluate_policy(
+    model: nn.Module,
+    cfg: TrainConfig,
+    uri: str,
+    episodes: list[int] | None = None,
+    max_batches: int | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    samples: int = 8,
+) -> dict[str, float]:
     """Held-out action MSE (dataset units) of one sampled chunk (what a robot executes), of the mean of
     `samples` chunks (close to the conditional mean: comparable with the mean-action baseline, since a
-    single sample's error also holds the spread of the action distribution), and of the mean action."""
+    single sample's error also holds the spread of the action distribution), and of the mean action.
+    """
     device = torch.device(device)
     model.eval()
     sums = _Sums()
@@ -132,8 +148,11 @@ def evaluate_policy(model: nn.Module, cfg: TrainConfig, uri: str, episodes: list
         pred, truth = draws[0], prep["actions"]
         valid = (~prep["is_pad"])[..., None].expand_as(pred)
         std = model.action_norm.std.float()
-        for name, p in (("action_mse", pred), (f"action_mse_mean{samples}", draws.mean(0)),
-                        ("mean_action_mse", model.action_norm.mean.float().expand_as(pred))):
+        for name, p in (
+            ("action_mse", pred),
+            (f"action_mse_mean{samples}", draws.mean(0)),
+            ("mean_action_mse", model.action_norm.mean.float().expand_as(pred)),
+        ):
             err = (p - truth).pow(2)[valid]
             sums.add(name, float(err.sum()), err.numel())
         scaled = ((pred - truth) / std).pow(2)[valid]
@@ -145,8 +164,14 @@ def evaluate_policy(model: nn.Module, cfg: TrainConfig, uri: str, episodes: list
     return res
 
 
-def evaluate(model: nn.Module, cfg: TrainConfig, uri: str, episodes: list[int] | None = None,
-             device: torch.device | str = "cpu", **kw: Any) -> dict[str, float]:
+def evaluate(
+    model: nn.Module,
+    cfg: TrainConfig,
+    uri: str,
+    episodes: list[int] | None = None,
+    device: torch.device | str = "cpu",
+    **kw: Any,
+) -> dict[str, float]:
     """The evaluation of the run's kind."""
     fn = evaluate_world_model if cfg.kind == "world-model" else evaluate_policy
     return fn(model, cfg, uri, episodes=episodes, device=device, **kw)

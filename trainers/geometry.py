@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .blocks import unpatchify
+from trainers.blocks import unpatchify
 
 POSE_DIM = 9  # first two rotation columns (6) + translation (3) of T_0^-1 T_t
 
@@ -33,10 +33,16 @@ class GeometryHead(nn.Module):
         self.patch = patch
         self.dense_channels = (1 if "depth" in targets else 0) + (2 if "flow" in targets else 0)
         if self.dense_channels:
-            self.dense = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.GELU(approximate="tanh"),
-                                       nn.Linear(dim, patch * patch * self.dense_channels))
+            self.dense = nn.Sequential(
+                nn.LayerNorm(dim),
+                nn.Linear(dim, dim),
+                nn.GELU(approximate="tanh"),
+                nn.Linear(dim, patch * patch * self.dense_channels),
+            )
         if "pose" in targets:
-            self.pose = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, POSE_DIM))
+            self.pose = nn.Sequential(
+                nn.LayerNorm(dim), nn.Linear(dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, POSE_DIM)
+            )
 
     def forward(self, tokens: torch.Tensor, T: int, h: int, w: int) -> dict[str, torch.Tensor]:
         out: dict[str, torch.Tensor] = {}

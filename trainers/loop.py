@@ -28,12 +28,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from .checkpoint import check_compatible, load_checkpoint, save_checkpoint, write_atomic
-from .config import PhaseConfig, TrainConfig, config_from_dict
-from .data import make_loader, prepare_policy, prepare_world_model
-from .errors import CheckpointError, TrainerError, TrainingDiverged
-from .policy import Policy
-from .world_model import TriBranchWorldModel
+from trainers.checkpoint import check_compatible, load_checkpoint, save_checkpoint, write_atomic
+from trainers.config import PhaseConfig, TrainConfig, config_from_dict
+from trainers.data import make_loader, prepare_policy, prepare_world_model
+from trainers.errors import CheckpointError, TrainerError, TrainingDiverged
+from trainers.policy import Policy
+from trainers.world_model import TriBranchWorldModel
 
 CHECKPOINT = "checkpoints/last.pt"
 MODEL = "model.pt"
@@ -53,9 +53,14 @@ class TrainResult:
     model: nn.Module | None = field(default=None, repr=False)  # the trained model (training form, on its device)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"out": str(self.out), "step": self.step, "final_loss": self.losses[-1] if self.losses else None,
-                "checkpoint": str(self.checkpoint) if self.checkpoint else None,
-                "model": str(self.model_path) if self.model_path else None, "evaluation": self.evaluation}
+        return {
+            "out": str(self.out),
+            "step": self.step,
+            "final_loss": self.losses[-1] if self.losses else None,
+            "checkpoint": str(self.checkpoint) if self.checkpoint else None,
+            "model": str(self.model_path) if self.model_path else None,
+            "evaluation": self.evaluation,
+        }
 
 
 # ----- distributed -------------------------------------------------------------------------------------
@@ -113,7 +118,13 @@ def rng_state() -> dict[str, Any]:
     np_state = np.random.get_state()
     state = {
         "torch": torch.get_rng_state(),
-        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "numpy": [
+            np_state[0],
+            torch.from_numpy(np_state[1].astype(np.int64)),
+            int(np_state[2]),
+            int(np_state[3]),
+            float(np_state[4]),
+        ],
         "python": random.getstate(),
     }
     if torch.cuda.is_available():
@@ -159,14 +170,20 @@ def lr_factor(cfg: TrainConfig, step: int) -> float:
     return warm * (o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
-def make_optimizer(model: nn.Module, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+def make_optimizer(
+    model: nn.Module, cfg: TrainConfig
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
     """AdamW (weight decay on matrices only) over every parameter: phases switch requires_grad, and
-    parameters without a gradient are skipped by AdamW, so one optimizer serves every phase."""
+    parameters without a gradient are skipped by AdamW, so one optimizer serves every phase.
+    """
     o = cfg.optim
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
     other = [p for n, p in model.named_parameters() if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay}, {"params": other, "weight_decay": 0.0}],
-                            lr=o.lr, betas=tuple(o.betas))
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": o.weight_decay}, {"params": other, "weight_decay": 0.0}],
+        lr=o.lr,
+        betas=tuple(o.betas),
+    )
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(cfg, s))
     return opt, sched
 
@@ -211,11 +228,15 @@ def build_model(cfg: TrainConfig, dims: dict[str, int]) -> nn.Module:
     if cfg.model.backbone == "world_model":  # type: ignore[union-attr]
         wm = load_world_model(cfg.model.world_model)  # type: ignore[union-attr]
         if list(wm.cfg.branches) != list(cfg.model.inputs):  # type: ignore[union-attr]
-            raise TrainerError(f"policy inputs {cfg.model.inputs} must equal the world model's branches {wm.cfg.branches}")
+            raise TrainerError(
+                f"policy inputs {cfg.model.inputs} must equal the world model's branches {wm.cfg.branches}"
+            )
         for key in ("size", "depth_max", "flow_scale"):  # the features only mean something in the world model's units
             mine, theirs = getattr(cfg.data, key), getattr(wm.data_cfg, key)  # type: ignore[attr-defined]
             if mine != theirs:
-                raise TrainerError(f"policy data.{key} {mine} differs from the world model's {theirs} ({cfg.model.world_model})")  # type: ignore[union-attr]
+                raise TrainerError(
+                    f"policy data.{key} {mine} differs from the world model's {theirs} ({cfg.model.world_model})"
+                )  # type: ignore[union-attr]
     return Policy(cfg.model, cfg.data, dims["action"], dims.get("state", 0), wm)  # type: ignore[arg-type]
 
 
@@ -233,7 +254,9 @@ def batch_dims(prep: dict[str, Any]) -> dict[str, int]:
     return dims
 
 
-def policy_statistics(loader, cfg: TrainConfig, device: torch.device) -> tuple[dict[str, int], torch.Tensor, torch.Tensor | None]:
+def policy_statistics(
+    loader, cfg: TrainConfig, device: torch.device
+) -> tuple[dict[str, int], torch.Tensor, torch.Tensor | None]:
     """Action/state sizes and samples from the first `norm_batches` batches; the loader is rewound after.
 
     Under DDP each rank reads its share; DDP's initial broadcast makes rank 0's statistics everyone's.
@@ -251,8 +274,10 @@ def policy_statistics(loader, cfg: TrainConfig, device: torch.device) -> tuple[d
             break
     loader.load_state_dict(start)
     if not actions:
-        raise TrainerError("the loader yields no batch: the dataset holds fewer clips than one global batch "
-                           "(lower data.batch_size or data.clip_len)")
+        raise TrainerError(
+            "the loader yields no batch: the dataset holds fewer clips than one global batch "
+            "(lower data.batch_size or data.clip_len)"
+        )
     return dims, torch.cat(actions), torch.cat(states) if states else None
 
 
@@ -266,15 +291,25 @@ def endless(loader) -> Iterator[dict[str, Any]]:
             yield batch
         empty = empty + 1 if n == 0 else 0
         if empty >= 2:
-            raise TrainerError("the loader yields no batch: the dataset holds fewer clips than one global batch "
-                               "(lower data.batch_size or data.clip_len)")
+            raise TrainerError(
+                "the loader yields no batch: the dataset holds fewer clips than one global batch "
+                "(lower data.batch_size or data.clip_len)"
+            )
 
 
 # ----- the loop ------------------------------------------------------------------------------------------
 
 
-def train(cfg: TrainConfig, data: str, out: str | Path, *, resume: bool = False, eval_data: str | None = None,
-          progress: bool = True, on_step: Callable[[int, dict[str, Any]], None] | None = None) -> TrainResult:
+def train(
+    cfg: TrainConfig,
+    data: str,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    eval_data: str | None = None,
+    progress: bool = True,
+    on_step: Callable[[int, dict[str, Any]], None] | None = None,
+) -> TrainResult:
     """Train `cfg` on dataset `data` into folder `out` (checkpoints, metrics.jsonl, model.pt, eval.json).
 
     resume: continue from out/checkpoints/last.pt (it must come from the same config).
@@ -285,7 +320,9 @@ def train(cfg: TrainConfig, data: str, out: str | Path, *, resume: bool = False,
     out = Path(out)
     ckpt_path = out / CHECKPOINT
     if not resume and ckpt_path.exists():
-        raise CheckpointError(f"{out} already holds a run ({CHECKPOINT}); pass --resume to continue it or choose another --out")
+        raise CheckpointError(
+            f"{out} already holds a run ({CHECKPOINT}); pass --resume to continue it or choose another --out"
+        )
     state = None
     if resume:
         state = load_checkpoint(ckpt_path)
@@ -338,7 +375,8 @@ def train(cfg: TrainConfig, data: str, out: str | Path, *, resume: bool = False,
             if not math.isfinite(mean_loss):
                 raise TrainingDiverged(
                     f"step {step}: loss is {mean_loss} (lr {sched.get_last_lr()[0]:.3g}); training diverged: lower optim.lr "
-                    f"or check the data; {'the last good checkpoint is ' + str(ckpt_path) if ckpt_path.exists() else 'no checkpoint was written'}")
+                    f"or check the data; {'the last good checkpoint is ' + str(ckpt_path) if ckpt_path.exists() else 'no checkpoint was written'}"
+                )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = _clip(model, cfg.optim.grad_clip)
@@ -348,12 +386,23 @@ def train(cfg: TrainConfig, data: str, out: str | Path, *, resume: bool = False,
             losses.append(float(loss.detach()))
             n_since += len(prep["caption"])
             if on_step is not None:
-                on_step(step, {"batch": batch, "loss": losses[-1], "model": model, "phase": cfg.model.phases[phase_idx].name})
+                on_step(
+                    step,
+                    {"batch": batch, "loss": losses[-1], "model": model, "phase": cfg.model.phases[phase_idx].name},
+                )
             done = step + 1
             if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps or step == start):
                 now = time.time()
-                rec = {"step": done, "loss": mean_loss, "lr": lr, "grad_norm": gnorm, "phase": cfg.model.phases[phase_idx].name,
-                       **logs, "samples_per_s": n_since * world / max(now - t_last, 1e-9), "time": now}
+                rec = {
+                    "step": done,
+                    "loss": mean_loss,
+                    "lr": lr,
+                    "grad_norm": gnorm,
+                    "phase": cfg.model.phases[phase_idx].name,
+                    **logs,
+                    "samples_per_s": n_since * world / max(now - t_last, 1e-9),
+                    "time": now,
+                }
                 t_last, n_since = now, 0
                 with open(out / METRICS, "a") as f:
                     f.write(json.dumps(rec) + "\n")
@@ -371,10 +420,11 @@ def train(cfg: TrainConfig, data: str, out: str | Path, *, resume: bool = False,
         result.model_path = out / MODEL
         save_inference_model(result.model_path, cfg, model, dims)
     if eval_data or cfg.data.eval_episodes:
-        from .evaluate import evaluate
+        from trainers.evaluate import evaluate
 
-        result.evaluation = evaluate(model, cfg, eval_data or data, episodes=None if eval_data else cfg.data.eval_episodes,
-                                     device=device)
+        result.evaluation = evaluate(
+            model, cfg, eval_data or data, episodes=None if eval_data else cfg.data.eval_episodes, device=device
+        )
         if rank == 0:
             write_atomic(out / "eval.json", json.dumps(result.evaluation, indent=1).encode())
     return result
@@ -400,23 +450,48 @@ def _clip(model: nn.Module, max_norm: float) -> float:
     return float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad) for p in params])))
 
 
-def _save(path: Path, cfg: TrainConfig, model: nn.Module, opt, sched, loader, step: int, dims: dict[str, int],
-          rank: int, world: int, data: str) -> None:
+def _save(
+    path: Path,
+    cfg: TrainConfig,
+    model: nn.Module,
+    opt,
+    sched,
+    loader,
+    step: int,
+    dims: dict[str, int],
+    rank: int,
+    world: int,
+    data: str,
+) -> None:
     rngs = _gather(rng_state(), world)  # every rank takes part; rank 0 writes
     if rank != 0:
         return
-    save_checkpoint(path, {
-        "kind": cfg.kind, "config": cfg.to_dict(), "fingerprint_config": cfg.fingerprint_dict(), "step": step,
-        "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-        "rng": rngs, "loader": loader.state_dict(), "dims": dims, "world_size": world, "data": str(data),
-    })
+    save_checkpoint(
+        path,
+        {
+            "kind": cfg.kind,
+            "config": cfg.to_dict(),
+            "fingerprint_config": cfg.fingerprint_dict(),
+            "step": step,
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(),
+            "rng": rngs,
+            "loader": loader.state_dict(),
+            "dims": dims,
+            "world_size": world,
+            "data": str(data),
+        },
+    )
 
 
 def save_inference_model(path: Path, cfg: TrainConfig, model: nn.Module, dims: dict[str, int]) -> None:
     """model.pt: config + weights for inference (a world model without its training-only geometry head)."""
     if isinstance(model, TriBranchWorldModel):
         model = model.inference_copy()
-    save_checkpoint(path, {"kind": cfg.kind, "config": cfg.to_dict(), "model": model.state_dict(), "dims": dims, "inference": True})
+    save_checkpoint(
+        path, {"kind": cfg.kind, "config": cfg.to_dict(), "model": model.state_dict(), "dims": dims, "inference": True}
+    )
 
 
 def load_policy(path: str | Path) -> tuple[Policy, TrainConfig]:
@@ -446,5 +521,12 @@ def _progress(cfg: TrainConfig, start: int, enabled: bool):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.kind}", unit="step", file=sys.stderr,
-                disable=None, dynamic_ncols=True)
+    return tqdm(
+        total=cfg.steps,
+        initial=start,
+        desc=f"train {cfg.kind}",
+        unit="step",
+        file=sys.stderr,
+        disable=None,
+        dynamic_ncols=True,
+    )

@@ -16,10 +16,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from .blocks import TimestepEmbedder
-from .config import DataConfig, PolicyConfig
-from .data import CHANNELS
-from .world_model import TriBranchWorldModel
+from trainers.blocks import TimestepEmbedder
+from trainers.config import DataConfig, PolicyConfig
+from trainers.data import CHANNELS
+from trainers.world_model import TriBranchWorldModel
 
 
 class Standardizer(nn.Module):
@@ -33,7 +33,7 @@ class Standardizer(nn.Module):
 
     @torch.no_grad()
     def fit(self, values: torch.Tensor) -> None:
-        """values [N, dim]; a dimension that barely varies keeps a std floor so it cannot explode."""
+        """Values [N, dim]; a dimension that barely varies keeps a std floor so it cannot explode."""
         v = values.reshape(-1, values.shape[-1]).double()
         std = v.std(dim=0, unbiased=False) if len(v) > 1 else torch.ones(v.shape[-1], dtype=torch.float64)
         floor = torch.clamp(1e-2 * std.max(), min=1e-6)
@@ -67,14 +67,19 @@ class SpatialSoftmax(nn.Module):
 class CNNEncoder(nn.Module):
     """Current-frame channels (RGB 3 + depth 1 + flow 2, as configured) -> feature vector."""
 
-    def __init__(self, inputs: list[str], channels: list[int], size: tuple[int, int], out_dim: int,
-                 pool: str = "spatial_softmax") -> None:
+    def __init__(
+        self, inputs: list[str], channels: list[int], size: tuple[int, int], out_dim: int, pool: str = "spatial_softmax"
+    ) -> None:
         super().__init__()
         self.inputs = list(inputs)
         layers: list[nn.Module] = []
         c_in = sum(CHANNELS[i] for i in inputs)
         for i, c in enumerate(channels):
-            layers += [nn.Conv2d(c_in, c, 3, stride=2 if i < len(channels) - 1 else 1, padding=1), nn.GroupNorm(min(8, c), c), nn.SiLU()]
+            layers += [
+                nn.Conv2d(c_in, c, 3, stride=2 if i < len(channels) - 1 else 1, padding=1),
+                nn.GroupNorm(min(8, c), c),
+                nn.SiLU(),
+            ]
             c_in = c
         self.conv = nn.Sequential(*layers)
         with torch.no_grad():
@@ -94,8 +99,15 @@ class CNNEncoder(nn.Module):
 class WorldModelEncoder(nn.Module):
     """Features of a frozen world model at one block and flow-matching time, projected to a vector."""
 
-    def __init__(self, world_model: TriBranchWorldModel, clip_len: int, block: int, timestep: float,
-                 size: tuple[int, int], out_dim: int) -> None:
+    def __init__(
+        self,
+        world_model: TriBranchWorldModel,
+        clip_len: int,
+        block: int,
+        timestep: float,
+        size: tuple[int, int],
+        out_dim: int,
+    ) -> None:
         super().__init__()
         self.wm = world_model.inference_copy()
         self.wm.requires_grad_(False)
@@ -125,8 +137,9 @@ class WorldModelEncoder(nn.Module):
                 xb = s * cur + (1 - s) * noise
                 xb[:, 0] = ob
                 x[b] = xb
-            _, feats = self.wm(x, torch.full((B,), s, device=first.device), captions,
-                               features_at=self.block, features_only=True)
+            _, feats = self.wm(
+                x, torch.full((B,), s, device=first.device), captions, features_at=self.block, features_only=True
+            )
             tokens = torch.cat([feats[b] for b in self.wm.branches], dim=1)
         return self.proj(self.reduce(tokens))
 
@@ -140,8 +153,10 @@ class FlowMatchingActionHead(nn.Module):
         self.inp = nn.Linear(chunk * action_dim, hidden)
         self.time = TimestepEmbedder(hidden)
         self.cond = nn.Linear(cond_dim, hidden)
-        self.blocks = nn.ModuleList(nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
-                                    for _ in range(depth))
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+            for _ in range(depth)
+        )
         self.film = nn.ModuleList(nn.Linear(hidden, 2 * hidden) for _ in range(depth))
         self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, chunk * action_dim))
         nn.init.zeros_(self.out[1].weight)
@@ -159,8 +174,14 @@ class FlowMatchingActionHead(nn.Module):
 class Policy(nn.Module):
     """Observation encoder (CNN or world model) + state + flow-matching action head."""
 
-    def __init__(self, cfg: PolicyConfig, data: DataConfig, action_dim: int, state_dim: int,
-                 world_model: TriBranchWorldModel | None = None) -> None:
+    def __init__(
+        self,
+        cfg: PolicyConfig,
+        data: DataConfig,
+        action_dim: int,
+        state_dim: int,
+        world_model: TriBranchWorldModel | None = None,
+    ) -> None:
         super().__init__()
         self.cfg = cfg
         self.action_dim, self.state_dim = action_dim, state_dim
@@ -169,8 +190,9 @@ class Policy(nn.Module):
         if cfg.backbone == "world_model":
             if world_model is None:
                 raise ValueError("backbone world_model needs the world model")
-            self.encoder: nn.Module = WorldModelEncoder(world_model, world_model_clip_len(world_model), cfg.feature_block,
-                                                        cfg.feature_timestep, size, feat)
+            self.encoder: nn.Module = WorldModelEncoder(
+                world_model, world_model_clip_len(world_model), cfg.feature_block, cfg.feature_timestep, size, feat
+            )
         else:
             self.encoder = CNNEncoder(cfg.inputs, cfg.cnn_channels, size, feat, cfg.cnn_pool)
         self.action_norm = Standardizer(action_dim)

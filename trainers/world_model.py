@@ -19,11 +19,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from .blocks import BranchBlock, FinalLayer, JointAttention, PatchEmbed, RoPE3D, TimestepEmbedder, unpatchify
-from .config import PhaseConfig, WorldModelConfig
-from .data import CHANNELS
-from .geometry import GeometryHead
-from .text import HashedTextEmbedding
+from trainers.blocks import BranchBlock, FinalLayer, JointAttention, PatchEmbed, RoPE3D, TimestepEmbedder, unpatchify
+from trainers.config import PhaseConfig, WorldModelConfig
+from trainers.data import CHANNELS
+from trainers.geometry import GeometryHead
+from trainers.text import HashedTextEmbedding
 
 
 class TriBranchWorldModel(nn.Module):
@@ -40,7 +40,8 @@ class TriBranchWorldModel(nn.Module):
         self.text = HashedTextEmbedding(D, cfg.text_buckets)
         self.rope = RoPE3D(D // cfg.heads, cfg.rope_theta)
         self.blocks = nn.ModuleList(
-            nn.ModuleDict({b: BranchBlock(D, cfg.heads, cfg.mlp_ratio) for b in self.branches}) for _ in range(cfg.blocks)
+            nn.ModuleDict({b: BranchBlock(D, cfg.heads, cfg.mlp_ratio) for b in self.branches})
+            for _ in range(cfg.blocks)
         )
         joint_at = [i for i in range(cfg.blocks) if (i + 1) % cfg.joint_every == 0] if len(self.branches) > 1 else []
         self.joint = nn.ModuleDict({str(i): JointAttention(self.branches, D, cfg.heads) for i in joint_at})
@@ -50,9 +51,15 @@ class TriBranchWorldModel(nn.Module):
 
     # ----- the network --------------------------------------------------------------------------
 
-    def forward(self, x: dict[str, torch.Tensor], s: torch.Tensor, captions: list[str],
-                keep: dict[str, torch.Tensor] | None = None, features_at: int | None = None,
-                features_only: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor] | None]:
+    def forward(
+        self,
+        x: dict[str, torch.Tensor],
+        s: torch.Tensor,
+        captions: list[str],
+        keep: dict[str, torch.Tensor] | None = None,
+        features_at: int | None = None,
+        features_only: bool = False,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor] | None]:
         """Velocities per branch ([B,T,C,H,W]) for clips x_s at times s; tokens after block `features_at`.
 
         features_only: stop after block `features_at` and return ({}, tokens) (policy features).
@@ -79,7 +86,9 @@ class TriBranchWorldModel(nn.Module):
         out = {b: unpatchify(self.final[b](hs[b], cond), T, h, w, p, CHANNELS[b]) for b in self.branches}
         return out, feats
 
-    def velocity(self, xs: dict[str, torch.Tensor], s: torch.Tensor, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def velocity(
+        self, xs: dict[str, torch.Tensor], s: torch.Tensor, out: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
         """The network's outputs as velocities (x-prediction: (x1_hat - x_s) / max(1 - s, t_eps))."""
         if self.cfg.prediction == "v":
             return out
@@ -153,8 +162,9 @@ class TriBranchWorldModel(nn.Module):
     # ----- inference -------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def generate(self, first: dict[str, torch.Tensor], captions: list[str], T: int, steps: int,
-                 gen: torch.Generator) -> dict[str, torch.Tensor]:
+    def generate(
+        self, first: dict[str, torch.Tensor], captions: list[str], T: int, steps: int, gen: torch.Generator
+    ) -> dict[str, torch.Tensor]:
         """Clips [B,T,C,H,W] (model space) whose frame 0 is `first` (branch -> [B,C,H,W]), by Euler integration."""
         B, _, H, W = first["rgb"].shape
         dev = first["rgb"].device

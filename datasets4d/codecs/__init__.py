@@ -20,19 +20,18 @@ from __future__ import annotations
 
 from typing import Any
 
-from .base import CodecError, FrameCodec
-from .depth import Depth16Codec
-from .flow import Flow16Codec
-from .image import JpegCodec, PngCodec
-from .raw import RawCodec
-from .video import AV1Codec, H264Codec, VideoCodec, VideoEncoder
+from datasets4d.codecs.base import CodecError, FrameCodec
+from datasets4d.codecs.depth import Depth16Codec
+from datasets4d.codecs.flow import Flow16Codec
+from datasets4d.codecs.image import JpegCodec, PngCodec
+from datasets4d.codecs.raw import RawCodec
+from datasets4d.codecs.video import AV1Codec, H264Codec, VideoCodec, VideoEncoder
 
 Codec = FrameCodec | VideoCodec
 
 #: codec name -> class, for :func:`from_spec`.
 CODECS: dict[str, type[FrameCodec] | type[VideoCodec]] = {
-    cls.name: cls
-    for cls in (JpegCodec, PngCodec, Depth16Codec, Flow16Codec, RawCodec, H264Codec, AV1Codec)
+    cls.name: cls for cls in (JpegCodec, PngCodec, Depth16Codec, Flow16Codec, RawCodec, H264Codec, AV1Codec)
 }
 #: codecs that store RGB uint8 frames (the choices for a camera column).
 RGB_CODECS = ("jpeg", "png", "h264", "av1")

@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import CodecError, FrameCodec, as_array, check_int, imdecode, imencode, shape_str
+from datasets4d.codecs.base import CodecError, FrameCodec, as_array, check_int, imdecode, imencode, shape_str
 
 SCALE = 64.0
 OFFSET = 2.0**15

@@ -8,7 +8,16 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from .base import CodecError, FrameCodec, as_array, check_int, image_bytes, imdecode, imencode, shape_str
+from datasets4d.codecs.base import (
+    CodecError,
+    FrameCodec,
+    as_array,
+    check_int,
+    image_bytes,
+    imdecode,
+    imencode,
+    shape_str,
+)
 
 # RGB(A) <-> OpenCV's BGR(A), by channel count.
 _TO_CV = {3: cv2.COLOR_RGB2BGR, 4: cv2.COLOR_RGBA2BGRA}
@@ -96,9 +105,7 @@ class PngCodec(FrameCodec):
         img = as_array(self.name, arr)
         if img.dtype == np.bool_:
             raise CodecError(f"{self.name}: bool masks must be cast to uint8 first (got {shape_str(img)})")
-        if img.dtype not in (np.uint8, np.uint16) or not (
-            img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (3, 4))
-        ):
+        if img.dtype not in (np.uint8, np.uint16) or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (3, 4))):
             raise CodecError(f"{self.name}: expected uint8/uint16 HxW, HxWx3 or HxWx4, got {shape_str(img)}")
         return imencode(self.name, ".png", _to_cv(img), [cv2.IMWRITE_PNG_COMPRESSION, self.level])
 

@@ -9,7 +9,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .base import CodecError, FrameCodec, as_array, as_buffer, shape_str
+from datasets4d.codecs.base import CodecError, FrameCodec, as_array, as_buffer, shape_str
 
 # Stored dtype codes: the position in this tuple. Append only, never reorder.
 DTYPES = ("bool", "uint8", "uint16", "int16", "int32", "int64", "float16", "float32", "float64")
@@ -77,7 +77,9 @@ class RawCodec(FrameCodec):
             raise CodecError(f"{self.name}: truncated header ({buf.size} bytes)")
         magic, version, code, flags, ndim = _HEAD.unpack_from(buf)
         if magic != MAGIC or version != VERSION or code >= len(DTYPES) or flags & ~FLAG_ZLIB:
-            raise CodecError(f"{self.name}: bad header (magic {magic!r}, version {version}, dtype {code}, flags {flags})")
+            raise CodecError(
+                f"{self.name}: bad header (magic {magic!r}, version {version}, dtype {code}, flags {flags})"
+            )
         if DTYPES[code] != self.dtype:
             raise CodecError(f"{self.name}: stored dtype {DTYPES[code]}, codec dtype {self.dtype}")
         start = _HEAD.size + 4 * ndim

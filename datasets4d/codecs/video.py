@@ -24,9 +24,20 @@ import av
 import cv2
 import numpy as np
 
-from .base import BytesLike, CodecError, check_int, shape_str, spec_of
+from datasets4d.codecs.base import BytesLike, CodecError, check_int, shape_str, spec_of
 
-X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow", "placebo")
+X264_PRESETS = (
+    "ultrafast",
+    "superfast",
+    "veryfast",
+    "faster",
+    "fast",
+    "medium",
+    "slow",
+    "slower",
+    "veryslow",
+    "placebo",
+)
 _TIME_BASE = Fraction(1, 30)  # nominal; timestamps are frame indices and are not stored
 
 
@@ -225,9 +236,7 @@ class VideoCodec:
         except av.FFmpegError as exc:
             raise CodecError(f"{self.name}: corrupt stream (frame {count} of {n}): {exc}") from None
         if count != n:
-            raise CodecError(
-                f"{self.name}: {n} packets gave {count} frames (corrupt, or packets[0] is not a keyframe)"
-            )
+            raise CodecError(f"{self.name}: {n} packets gave {count} frames (corrupt, or packets[0] is not a keyframe)")
         if out is None:
             out = np.empty((0, height or 0, width or 0, 3), np.uint8)
         return out

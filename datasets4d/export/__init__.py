@@ -15,8 +15,8 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
-from ..dataset import Dataset
-from ..errors import D4DError
+from datasets4d.core.dataset import Dataset
+from datasets4d.errors import D4DError
 
 ENTRY_POINT_GROUP = "datasets4d.exporters"
 BUILTIN = {
@@ -71,7 +71,9 @@ def _check_out(ds: Dataset, out: Path, overwrite: bool) -> None:
             raise ExportError(f"{out} holds a datasets4d dataset; refusing to overwrite it")
 
 
-def export(ds: Dataset, fmt: str, out: str, overwrite: bool = False, episodes: list[int] | None = None, **options: Any) -> dict:
+def export(
+    ds: Dataset, fmt: str, out: str, overwrite: bool = False, episodes: list[int] | None = None, **options: Any
+) -> dict:
     """Export `ds` (or some episodes) to folder `out` in format `fmt`; returns the exporter's report."""
     cls = exporter_class(fmt)
     out_path = Path(out).expanduser().resolve()

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from ..dataset import Dataset
-from ..stats import load_episodes, lerobot_stats
-from . import ExportError
-from .video import Mp4Writer
+from datasets4d.core.dataset import Dataset
+from datasets4d.export import ExportError
+from datasets4d.export.video import Mp4Writer
+from datasets4d.summaries.stats import lerobot_stats, load_episodes
 
 CHUNK_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -44,8 +44,10 @@ def _check_uniform(rows: list[dict]) -> dict[str, Any]:
     for r in rows[1:]:
         for key in ("fps", "cameras", "widths", "heights", "state_dim", "action_dim"):
             if r[key] != first[key]:
-                raise ExportError(f"LeRobot needs one {key} for all episodes: episode {first['episode']} has {first[key]}, "
-                                  f"episode {r['episode']} has {r[key]}; export them separately with --episodes")
+                raise ExportError(
+                    f"LeRobot needs one {key} for all episodes: episode {first['episode']} has {first[key]}, "
+                    f"episode {r['episode']} has {r[key]}; export them separately with --episodes"
+                )
     if abs(first["fps"] - round(first["fps"])) > 1e-6:
         raise ExportError(f"LeRobot stores an integer fps; episode {first['episode']} has {first['fps']}")
     return first
@@ -53,17 +55,36 @@ def _check_uniform(rows: list[dict]) -> dict[str, Any]:
 
 def _features(first: dict, meta: dict) -> dict[str, dict]:
     feats: dict[str, dict] = {}
-    for key, dim, names_key in (("observation.state", first["state_dim"], "state_names"), ("action", first["action_dim"], "action_names")):
+    for key, dim, names_key in (
+        ("observation.state", first["state_dim"], "state_names"),
+        ("action", first["action_dim"], "action_names"),
+    ):
         if dim:
             names = meta.get(names_key)
-            feats[key] = {"dtype": "float32", "shape": [dim], "names": list(names) if names and len(names) == dim else [f"{key.split('.')[-1]}_{i}" for i in range(dim)]}
+            feats[key] = {
+                "dtype": "float32",
+                "shape": [dim],
+                "names": list(names)
+                if names and len(names) == dim
+                else [f"{key.split('.')[-1]}_{i}" for i in range(dim)],
+            }
     fps = int(round(first["fps"]))
     for cam, w, h in zip(first["cameras"], first["widths"], first["heights"]):
         w2, h2 = w + w % 2, h + h % 2
         feats[camera_key(cam)] = {
-            "dtype": "video", "shape": [h2, w2, 3], "names": ["height", "width", "channels"],
-            "info": {"video.height": h2, "video.width": w2, "video.codec": "h264", "video.pix_fmt": "yuv420p",
-                     "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False},
+            "dtype": "video",
+            "shape": [h2, w2, 3],
+            "names": ["height", "width", "channels"],
+            "info": {
+                "video.height": h2,
+                "video.width": w2,
+                "video.codec": "h264",
+                "video.pix_fmt": "yuv420p",
+                "video.is_depth_map": False,
+                "video.fps": fps,
+                "video.channels": 3,
+                "has_audio": False,
+            },
         }
     feats["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
     for k in ("frame_index", "episode_index", "index", "task_index"):
@@ -75,7 +96,9 @@ class LeRobotExporter:
     name = "lerobot"
     description = "LeRobot v3.0 (parquet + H.264 videos + meta), loadable by lerobot.datasets.LeRobotDataset"
 
-    def export(self, ds: Dataset, out: Path, episodes: list[dict], crf: int = 18, progress: bool = True, **_: Any) -> dict:
+    def export(
+        self, ds: Dataset, out: Path, episodes: list[dict], crf: int = 18, progress: bool = True, **_: Any
+    ) -> dict:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -96,19 +119,35 @@ class LeRobotExporter:
             path = out / DATA_PATH.format(chunk_index=chunk, file_index=file)
             path.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(table, path)
-            rec: dict[str, Any] = {"episode_index": new_id, "tasks": [r["task"] or ""], "length": n,
-                                   "data/chunk_index": chunk, "data/file_index": file,
-                                   "dataset_from_index": index, "dataset_to_index": index + n}
+            rec: dict[str, Any] = {
+                "episode_index": new_id,
+                "tasks": [r["task"] or ""],
+                "length": n,
+                "data/chunk_index": chunk,
+                "data/file_index": file,
+                "dataset_from_index": index,
+                "dataset_to_index": index + n,
+            }
             for cam in r["cameras"]:
                 key = camera_key(cam)
                 vpath = out / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
                 vpath.parent.mkdir(parents=True, exist_ok=True)
                 self._write_video(ds, r, cam, vpath, fps, crf, bar)
-                rec.update({f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
-                            f"videos/{key}/from_timestamp": 0.0, f"videos/{key}/to_timestamp": n / fps})
+                rec.update(
+                    {
+                        f"videos/{key}/chunk_index": chunk,
+                        f"videos/{key}/file_index": file,
+                        f"videos/{key}/from_timestamp": 0.0,
+                        f"videos/{key}/to_timestamp": n / fps,
+                    }
+                )
             ep_stats = lerobot_stats(ds, [r], camera_keys={c: camera_key(c) for c in r["cameras"]})
-            ep_stats["episode_index"] = {k: ([float(new_id)] if k != "count" else v) for k, v in ep_stats["episode_index"].items()}
-            ep_stats["index"] = {k: ([x + index for x in v] if k not in ("count", "std") else v) for k, v in ep_stats["index"].items()}
+            ep_stats["episode_index"] = {
+                k: ([float(new_id)] if k != "count" else v) for k, v in ep_stats["episode_index"].items()
+            }
+            ep_stats["index"] = {
+                k: ([x + index for x in v] if k not in ("count", "std") else v) for k, v in ep_stats["index"].items()
+            }
             for feat, st in ep_stats.items():
                 for stat, value in st.items():
                     rec[f"stats/{feat}/{stat}"] = value
@@ -124,10 +163,19 @@ class LeRobotExporter:
         stats = lerobot_stats(ds, rows, camera_keys={c: camera_key(c) for c in first["cameras"]})
         (out / "meta/stats.json").write_text(json.dumps(stats, indent=1))
         info = {
-            "codebase_version": "v3.0", "robot_type": first["robot_type"] or None, "total_episodes": len(rows),
-            "total_frames": index, "total_tasks": len(tasks), "chunks_size": CHUNK_SIZE, "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 500, "fps": fps, "splits": {"train": f"0:{len(rows)}"},
-            "data_path": DATA_PATH, "video_path": VIDEO_PATH, "features": features,
+            "codebase_version": "v3.0",
+            "robot_type": first["robot_type"] or None,
+            "total_episodes": len(rows),
+            "total_frames": index,
+            "total_tasks": len(tasks),
+            "chunks_size": CHUNK_SIZE,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500,
+            "fps": fps,
+            "splits": {"train": f"0:{len(rows)}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH,
+            "features": features,
             "datasets4d": {"dataset": ds.uri, "commit": ds.version, "episodes": [r["episode"] for r in rows]},
         }
         (out / "meta/info.json").write_text(json.dumps(info, indent=4))
@@ -165,7 +213,9 @@ class LeRobotExporter:
         try:
             import pandas as pd
         except ImportError:
-            raise ExportError("the LeRobot export needs pandas (LeRobot reads meta/tasks.parquet with a pandas index)") from None
+            raise ExportError(
+                "the LeRobot export needs pandas (LeRobot reads meta/tasks.parquet with a pandas index)"
+            ) from None
         df = pd.DataFrame({"task_index": list(tasks.values())}, index=list(tasks.keys()))
         df.to_parquet(out / "meta/tasks.parquet")
 

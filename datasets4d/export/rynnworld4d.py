@@ -27,13 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from ..dataset import Dataset
-from ..errors import D4DError
-from ..stats import compute_stats, load_episodes
-from ..summary import annotation_kind, caption_text
-from . import ExportError
-from .colorize import DEPTH_MAX_M, depth_to_u8, flow_to_rgb
-from .video import Mp4Writer
+from datasets4d.core.dataset import Dataset
+from datasets4d.errors import D4DError
+from datasets4d.export import ExportError
+from datasets4d.export.video import Mp4Writer
+from datasets4d.summaries.stats import compute_stats, load_episodes
+from datasets4d.summaries.summary import annotation_kind, caption_text
+from datasets4d.util.colorize import DEPTH_MAX_M, depth_to_u8, flow_to_rgb
 
 WIDTH, HEIGHT = 640, 480
 READ = 32
@@ -43,7 +43,12 @@ def crop_transform(w: int, h: int, out_w: int = WIDTH, out_h: int = HEIGHT) -> d
     """Resize-then-centre-crop parameters taking a w×h image to out_w×out_h."""
     s = max(out_w / w, out_h / h)
     rw, rh = max(out_w, int(round(w * s))), max(out_h, int(round(h * s)))
-    return {"resized": [rw, rh], "scale": [rw / w, rh / h], "offset": [(rw - out_w) // 2, (rh - out_h) // 2], "size": [out_w, out_h]}
+    return {
+        "resized": [rw, rh],
+        "scale": [rw / w, rh / h],
+        "offset": [(rw - out_w) // 2, (rh - out_h) // 2],
+        "size": [out_w, out_h],
+    }
 
 
 def apply_crop(img: np.ndarray, t: dict[str, Any], nearest: bool = False) -> np.ndarray:
@@ -95,8 +100,18 @@ class RynnWorld4DExporter:
     name = "rynnworld4d"
     description = "RynnWorld-4D layout: 640x480 RGB, 8-bit depth [0,5] m and colour-coded flow videos, captions.json"
 
-    def export(self, ds: Dataset, out: Path, episodes: list[dict], flow: str | None = None, depth: str | None = None,
-               crf: int = 18, flow_max: float | None = None, progress: bool = True, **_: Any) -> dict:
+    def export(
+        self,
+        ds: Dataset,
+        out: Path,
+        episodes: list[dict],
+        flow: str | None = None,
+        depth: str | None = None,
+        crf: int = 18,
+        flow_max: float | None = None,
+        progress: bool = True,
+        **_: Any,
+    ) -> dict:
         flow_name = _find(ds, "flow", flow)
         depth_name = _find(ds, "depth", depth)
         caption_name = _find(ds, "caption", None)
@@ -111,7 +126,12 @@ class RynnWorld4DExporter:
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=sum(r["num_frames"] * len(r["cameras"]) for r in episodes), desc="export rynnworld4d", unit="frame", leave=False)
+            bar = tqdm(
+                total=sum(r["num_frames"] * len(r["cameras"]) for r in episodes),
+                desc="export rynnworld4d",
+                unit="frame",
+                leave=False,
+            )
         clips, captions = [], []
         try:
             for r in episodes:
@@ -124,14 +144,25 @@ class RynnWorld4DExporter:
                 bar.close()
         (out / "captions.json").write_text(json.dumps(captions, indent=1))
         meta = {
-            "format": "rynnworld4d", "dataset": ds.uri, "commit": ds.version, "resolution": [WIDTH, HEIGHT],
+            "format": "rynnworld4d",
+            "dataset": ds.uri,
+            "commit": ds.version,
+            "resolution": [WIDTH, HEIGHT],
             "depth": {"encoding": "8-bit luma, linear", "range_m": [0.0, DEPTH_MAX_M], "invalid": 0, "source": None},
-            "flow": {"encoding": "Middlebury colour wheel", "annotation": flow_name, "max_px_at_original_size": flow_max},
+            "flow": {
+                "encoding": "Middlebury colour wheel",
+                "annotation": flow_name,
+                "max_px_at_original_size": flow_max,
+            },
             "crop": "resize by max(640/W, 480/H) then centre-crop 640x480; depth/flow nearest, flow vectors scaled",
             "clips": clips,
         }
         (out / "metadata.json").write_text(json.dumps(meta, indent=1))
-        return {"clips": len(clips), "with_depth": sum(c["depth"] is not None for c in clips), "with_flow": sum(c["flow"] is not None for c in clips)}
+        return {
+            "clips": len(clips),
+            "with_depth": sum(c["depth"] is not None for c in clips),
+            "with_flow": sum(c["flow"] is not None for c in clips),
+        }
 
     def _clip(self, ds: Dataset, r: dict, cam: str, out: Path, flow_name, depth_name, caption_name, crf, flow_max, bar):
         e, n = r["episode"], r["num_frames"]
@@ -173,12 +204,33 @@ class RynnWorld4DExporter:
         finally:
             for w in writers.values():
                 w.close()
-        clip = {"clip": name, "episode": e, "camera": cam, "frames": n, "fps": r["fps"], "source_size": [r["widths"][i], r["heights"][i]],
-                "crop": t, "intrinsics": k0, "depth": depth_col, "flow": flow_col, "flow_max_px": scaled_max}
-        cap = {"clip": name, "video": f"videos/{name}.mp4", "depth": f"depth/{name}.mp4" if depth_col else None,
-               "flow": f"flow/{name}.mp4" if flow_col else None, "episode": e, "camera": cam, "frames": n, "fps": r["fps"],
-               "caption": segments[0]["text"] if segments else (r["task"] or ""), "segments": segments, "task": r["task"],
-               "source": r["source"]}
+        clip = {
+            "clip": name,
+            "episode": e,
+            "camera": cam,
+            "frames": n,
+            "fps": r["fps"],
+            "source_size": [r["widths"][i], r["heights"][i]],
+            "crop": t,
+            "intrinsics": k0,
+            "depth": depth_col,
+            "flow": flow_col,
+            "flow_max_px": scaled_max,
+        }
+        cap = {
+            "clip": name,
+            "video": f"videos/{name}.mp4",
+            "depth": f"depth/{name}.mp4" if depth_col else None,
+            "flow": f"flow/{name}.mp4" if flow_col else None,
+            "episode": e,
+            "camera": cam,
+            "frames": n,
+            "fps": r["fps"],
+            "caption": segments[0]["text"] if segments else (r["task"] or ""),
+            "segments": segments,
+            "task": r["task"],
+            "source": r["source"],
+        }
         return clip, cap
 
 

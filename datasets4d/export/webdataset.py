@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from ..codecs import from_spec
-from ..dataset import Dataset
-from ..summary import annotation_kind
-from . import ExportError
+from datasets4d.codecs import from_spec
+from datasets4d.core.dataset import Dataset
+from datasets4d.export import ExportError
+from datasets4d.summaries.summary import annotation_kind
 
 READ = 32
 
@@ -86,18 +86,35 @@ class WebDatasetExporter:
     name = "webdataset"
     description = "WebDataset tar shards: per-frame rgb.jpg, depth.png (mm), flow.png (KITTI), json metadata"
 
-    def export(self, ds: Dataset, out: Path, episodes: list[dict], shard_size: int = 1000, flow: str | None = None,
-               progress: bool = True, **_: Any) -> dict:
+    def export(
+        self,
+        ds: Dataset,
+        out: Path,
+        episodes: list[dict],
+        shard_size: int = 1000,
+        flow: str | None = None,
+        progress: bool = True,
+        **_: Any,
+    ) -> dict:
         if shard_size < 1:
             raise ExportError("--shard-size must be at least 1")
         flow_name = _flow_annotation(ds, flow)
-        jpeg, depth16, flow16 = from_spec({"codec": "jpeg", "quality": 95}), from_spec({"codec": "depth16"}), from_spec({"codec": "flow16"})
+        jpeg, depth16, flow16 = (
+            from_spec({"codec": "jpeg", "quality": 95}),
+            from_spec({"codec": "depth16"}),
+            from_spec({"codec": "flow16"}),
+        )
         writer = _ShardWriter(out, shard_size)
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=sum(r["num_frames"] * len(r["cameras"]) for r in episodes), desc="export webdataset", unit="frame", leave=False)
+            bar = tqdm(
+                total=sum(r["num_frames"] * len(r["cameras"]) for r in episodes),
+                desc="export webdataset",
+                unit="frame",
+                leave=False,
+            )
         samples = 0
         try:
             for r in episodes:
@@ -106,7 +123,9 @@ class WebDatasetExporter:
                     flow_col = f"{flow_name}/{next(iter(ds.annotations()[flow_name]['columns']))}" if covered else None
                     for start in range(0, r["num_frames"], READ):
                         length = min(READ, r["num_frames"] - start)
-                        cols = ["rgb", "intrinsics", "pose", "state", "action", "timestamp"] + (["depth"] if r["has_depth"] else [])
+                        cols = ["rgb", "intrinsics", "pose", "state", "action", "timestamp"] + (
+                            ["depth"] if r["has_depth"] else []
+                        )
                         win = ds.read_window(r["episode"], cam, start, length, cols + ([flow_col] if flow_col else []))
                         for i in range(length):
                             t = start + i
@@ -115,7 +134,9 @@ class WebDatasetExporter:
                                 files["depth.png"] = depth16.encode(win["depth"][i])
                             if flow_col:
                                 files["flow.png"] = flow16.encode(win[flow_col][i])
-                            files["json"] = json.dumps(_metadata(r, cam, t, win, i, flow_name if flow_col else None)).encode()
+                            files["json"] = json.dumps(
+                                _metadata(r, cam, t, win, i, flow_name if flow_col else None)
+                            ).encode()
                             writer.add(sample_key(r["episode"], cam, t), files)
                             samples += 1
                         if bar is not None:
@@ -125,9 +146,17 @@ class WebDatasetExporter:
             if bar is not None:
                 bar.close()
         index = {
-            "format": "webdataset", "dataset": ds.uri, "commit": ds.version, "samples": samples, "shards": writer.shards,
-            "files": {"rgb.jpg": "RGB JPEG q95", "depth.png": "uint16 PNG, millimetres, 0 = invalid",
-                      "flow.png": f"KITTI flow PNG from {flow_name}" if flow_name else None, "json": "per-frame metadata"},
+            "format": "webdataset",
+            "dataset": ds.uri,
+            "commit": ds.version,
+            "samples": samples,
+            "shards": writer.shards,
+            "files": {
+                "rgb.jpg": "RGB JPEG q95",
+                "depth.png": "uint16 PNG, millimetres, 0 = invalid",
+                "flow.png": f"KITTI flow PNG from {flow_name}" if flow_name else None,
+                "json": "per-frame metadata",
+            },
         }
         (out / "shards.json").write_text(json.dumps(index, indent=1))
         return {"samples": samples, "shards": len(writer.shards)}
@@ -139,9 +168,19 @@ def _vec(a: np.ndarray) -> list | None:
 
 def _metadata(r: dict, cam: str, t: int, win: dict, i: int, flow_name: str | None) -> dict:
     return {
-        "episode": r["episode"], "camera": cam, "frame": t, "timestamp": float(win["timestamp"][i]),
-        "width": int(win["rgb"].shape[2]), "height": int(win["rgb"].shape[1]), "fps": r["fps"],
-        "intrinsics": _vec(win["intrinsics"][i]), "pose": _vec(win["pose"][i]),
-        "state": _vec(win["state"][i]), "action": _vec(win["action"][i]),
-        "task": r["task"], "source": r["source"], "embodiment": r["embodiment"], "flow": flow_name,
+        "episode": r["episode"],
+        "camera": cam,
+        "frame": t,
+        "timestamp": float(win["timestamp"][i]),
+        "width": int(win["rgb"].shape[2]),
+        "height": int(win["rgb"].shape[1]),
+        "fps": r["fps"],
+        "intrinsics": _vec(win["intrinsics"][i]),
+        "pose": _vec(win["pose"][i]),
+        "state": _vec(win["state"][i]),
+        "action": _vec(win["action"][i]),
+        "task": r["task"],
+        "source": r["source"],
+        "embodiment": r["embodiment"],
+        "flow": flow_name,
     }

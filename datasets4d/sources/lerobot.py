@@ -35,9 +35,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..errors import SourceError
-from .base import EpisodeData, FrameData, Source
-from .video import VideoReader, failed_episode, packet_digests
+from datasets4d.errors import SourceError
+from datasets4d.format.records import EpisodeData, FrameData
+from datasets4d.sources.base import Source
+from datasets4d.sources.video.source import VideoReader, failed_episode, packet_digests
 
 log = logging.getLogger("datasets4d.sources.lerobot")
 
@@ -65,7 +66,7 @@ class EpisodeEntry:
 
 def camera_name(key: str) -> str:
     """Dataset camera name of a LeRobot feature key (observation.images.front -> front)."""
-    return key[len(CAMERA_PREFIX):] if key.startswith(CAMERA_PREFIX) else key
+    return key[len(CAMERA_PREFIX) :] if key.startswith(CAMERA_PREFIX) else key
 
 
 def _names(feature: dict) -> list[str] | None:
@@ -135,7 +136,9 @@ class LeRobotSource(Source):
             raise SourceError(f"{info_path}: unreadable: {e}") from None
         self.version = str(self.info.get("codebase_version", "?"))
         if self.version not in SUPPORTED_VERSIONS:
-            raise SourceError(f"{info_path}: codebase_version {self.version} not supported (reads {', '.join(SUPPORTED_VERSIONS)})")
+            raise SourceError(
+                f"{info_path}: codebase_version {self.version} not supported (reads {', '.join(SUPPORTED_VERSIONS)})"
+            )
         self.fps = float(self.info.get("fps") or 0)
         if self.fps <= 0:
             raise SourceError(f"{info_path}: no fps")
@@ -164,7 +167,9 @@ class LeRobotSource(Source):
             if not path.is_file():
                 return {}
             t = pq.read_table(path)
-            text_col = "task" if "task" in t.column_names else next((c for c in t.column_names if c != "task_index"), None)
+            text_col = (
+                "task" if "task" in t.column_names else next((c for c in t.column_names if c != "task_index"), None)
+            )
             if text_col is None:
                 return {}
             return dict(zip(t["task_index"].to_pylist(), t[text_col].to_pylist()))
@@ -216,13 +221,18 @@ class LeRobotSource(Source):
             t = pq.read_table(f, columns=[c for c in want if c in schema.names])
             for r in t.to_pylist():
                 ep = int(r["episode_index"])
-                data = self.root / self.info["data_path"].format(chunk_index=r["data/chunk_index"], file_index=r["data/file_index"])
+                data = self.root / self.info["data_path"].format(
+                    chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]
+                )
                 videos = {}
                 for key in self.video_keys:
                     if r.get(f"videos/{key}/chunk_index") is None:
                         continue
                     vf = self.root / self.info["video_path"].format(
-                        video_key=key, chunk_index=r[f"videos/{key}/chunk_index"], file_index=r[f"videos/{key}/file_index"])
+                        video_key=key,
+                        chunk_index=r[f"videos/{key}/chunk_index"],
+                        file_index=r[f"videos/{key}/file_index"],
+                    )
                     videos[key] = (vf, float(r[f"videos/{key}/from_timestamp"]), float(r[f"videos/{key}/to_timestamp"]))
                 out.append(EpisodeEntry(ep, int(r["length"]), list(r.get("tasks") or []), data, videos))
         return sorted(out, key=lambda e: e.index)
@@ -247,7 +257,9 @@ class LeRobotSource(Source):
         present = [k for k in self.video_keys if any(e.videos.get(k) and e.videos[k][0].is_file() for e in entries)]
         absent = [k for k in self.video_keys if k not in present]
         if absent:
-            log.warning("%s: no video file of camera(s) %s is present: ingesting without them", self.root, ", ".join(absent))
+            log.warning(
+                "%s: no video file of camera(s) %s is present: ingesting without them", self.root, ", ".join(absent)
+            )
         keys = present + self.image_keys
         digests = _VideoDigests(entries, present)
         try:
@@ -258,8 +270,9 @@ class LeRobotSource(Source):
                 r.close()
             self._readers.clear()
 
-    def _episode(self, entry: EpisodeEntry, keys: list[str], absent: list[str], digests: "_VideoDigests",
-                 tasks_by_index: dict) -> EpisodeData:
+    def _episode(
+        self, entry: EpisodeEntry, keys: list[str], absent: list[str], digests: "_VideoDigests", tasks_by_index: dict
+    ) -> EpisodeData:
         name = f"{self.root.name}/episode_{entry.index:06d}"
         uri = f"{self.root.resolve()}#episode={entry.index}"
         missing = [str(entry.data_file)] if not entry.data_file.is_file() else []
@@ -268,14 +281,24 @@ class LeRobotSource(Source):
                 missing.append(str(entry.videos[k][0]) if k in entry.videos else f"video of {k}")
         if missing:
             # "warn and skip": ingest reports the failed episode once and goes on with the others
-            err = SourceError(f"{self.root}: episode {entry.index}: file(s) absent: {', '.join(os.path.relpath(m, self.root) for m in missing)}")
+            err = SourceError(
+                f"{self.root}: episode {entry.index}: file(s) absent: {', '.join(os.path.relpath(m, self.root) for m in missing)}"
+            )
             return failed_episode(name, uri, "", self.kind, err)
         try:
             rows = self._rows(entry)
         except (OSError, pa.ArrowException) as e:
-            return failed_episode(name, uri, "", self.kind, SourceError(f"{entry.data_file}: unreadable parquet: {(str(e).strip().splitlines() or [''])[0]}"))
+            return failed_episode(
+                name,
+                uri,
+                "",
+                self.kind,
+                SourceError(f"{entry.data_file}: unreadable parquet: {(str(e).strip().splitlines() or [''])[0]}"),
+            )
         if rows.num_rows == 0:
-            return failed_episode(name, uri, "", self.kind, SourceError(f"{entry.data_file}: no rows of episode {entry.index}"))
+            return failed_episode(
+                name, uri, "", self.kind, SourceError(f"{entry.data_file}: no rows of episode {entry.index}")
+            )
         tasks = entry.tasks
         if not tasks and "task_index" in rows.column_names:  # older metadata: tasks only per row
             tasks = sorted({tasks_by_index.get(i, "") for i in rows["task_index"].to_pylist()} - {""})
@@ -287,22 +310,36 @@ class LeRobotSource(Source):
                 h.update(f"{k}:{digests.get(k, entry)}\n".encode())
         meta: dict[str, Any] = {
             "reader": READER_VERSION,
-            "lerobot": {"codebase_version": self.version, "episode_index": entry.index, "length": entry.length,
-                        "repo_id": self.info.get("repo_id"), "root": str(self.root.resolve())},
+            "lerobot": {
+                "codebase_version": self.version,
+                "episode_index": entry.index,
+                "length": entry.length,
+                "repo_id": self.info.get("repo_id"),
+                "root": str(self.root.resolve()),
+            },
             "cameras": {camera_name(k): k for k in keys} or {PLACEHOLDER_CAMERA: "placeholder: no camera data"},
             "tasks": tasks,
             "state_names": self.state_names,
             "action_names": self.action_names,
         }
         if entry.videos:
-            meta["videos"] = {camera_name(k): {"file": os.path.relpath(f, self.root), "from_s": a, "to_s": b}
-                              for k, (f, a, b) in entry.videos.items() if k in keys}
+            meta["videos"] = {
+                camera_name(k): {"file": os.path.relpath(f, self.root), "from_s": a, "to_s": b}
+                for k, (f, a, b) in entry.videos.items()
+                if k in keys
+            }
         if absent:
             meta["absent_cameras"] = [camera_name(k) for k in absent]
         if not keys:
             meta["placeholder_camera"] = PLACEHOLDER_CAMERA
         if rows.num_rows != entry.length:
-            log.warning("%s: episode %d: metadata says %d frames, the data file holds %d", self.root, entry.index, entry.length, rows.num_rows)
+            log.warning(
+                "%s: episode %d: metadata says %d frames, the data file holds %d",
+                self.root,
+                entry.index,
+                entry.length,
+                rows.num_rows,
+            )
         return EpisodeData(
             name=name,
             cameras=cams,
@@ -328,7 +365,11 @@ class LeRobotSource(Source):
         return r
 
     def _frames(self, entry: EpisodeEntry, rows: pa.Table, keys: list[str]) -> Iterator[FrameData]:
-        ts = rows["timestamp"].to_numpy().astype(np.float64) if "timestamp" in rows.column_names else np.arange(rows.num_rows) / self.fps
+        ts = (
+            rows["timestamp"].to_numpy().astype(np.float64)
+            if "timestamp" in rows.column_names
+            else np.arange(rows.num_rows) / self.fps
+        )
         state, action = _matrix(rows, STATE_KEY), _matrix(rows, ACTION_KEY)
         streams: dict[str, Iterator] = {}
         for k in (k for k in keys if k in self.video_keys):
@@ -340,7 +381,9 @@ class LeRobotSource(Source):
         for i in range(rows.num_rows):
             rgb = {cam: next(it).rgb for cam, it in streams.items()}
             for cam, cells in images.items():
-                rgb[cam] = _decode_image(cells[i], self.root, f"{entry.data_file}: episode {entry.index} frame {i} camera {cam}")
+                rgb[cam] = _decode_image(
+                    cells[i], self.root, f"{entry.data_file}: episode {entry.index} frame {i} camera {cam}"
+                )
             if not keys:
                 rgb[PLACEHOLDER_CAMERA] = _PLACEHOLDER
             yield FrameData(

@@ -1,1 +1,0 @@
-"""Subcommands of `d4d` beyond the core ones; each module has `register(subparsers)`."""

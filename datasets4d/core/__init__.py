@@ -1,0 +1,1 @@
+"""The storage core: the dataset (read side), the writer, commits and verification."""

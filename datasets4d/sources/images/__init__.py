@@ -1,0 +1,1 @@
+"""Image sequences: frame folders, TUM RGB-D, color/depth/pose layouts, calibration files."""

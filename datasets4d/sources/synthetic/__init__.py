@@ -1,0 +1,1 @@
+"""The synthetic tabletop scenes: scene, ray caster and source."""

@@ -1,0 +1,1 @@
+"""Video files (mp4, mkv, ...) decoded with PyAV."""

@@ -1,0 +1,1 @@
+"""Live recording from robots over zenoh."""

@@ -1,0 +1,1 @@
+"""Per-episode summaries, mergeable sketches, and dataset statistics merged from them."""

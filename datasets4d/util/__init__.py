@@ -1,0 +1,1 @@
+"""Shared utilities below every layer: plugin loading, hashing, geometry, colouring, compatibility shims."""
