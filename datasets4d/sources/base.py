@@ -5,13 +5,29 @@ from __future__ import annotations
 import hashlib
 import threading
 from concurrent.futures import Future
+from dataclasses import dataclass
 from importlib.metadata import entry_points
-from typing import Any, Iterator
+from typing import Any, Callable, ClassVar, Iterator
 
 from datasets4d.errors import UnknownScheme
 from datasets4d.format.records import EpisodeData
 
 ENTRY_POINT_GROUP = "datasets4d.sources"
+
+
+@dataclass(frozen=True)
+class Option:
+    """An option a source declares: keyword name, parser of its command-line text, help.
+
+    ``flag=True`` makes it a ``--name`` flag of ``d4d ingest`` (several sources may declare the same
+    flag); every declared option is also accepted as ``--option name=value``.
+    """
+
+    name: str
+    type: Callable[[str], Any] = str
+    help: str = ""
+    metavar: str | None = None
+    flag: bool = False
 
 
 class Source:
@@ -23,6 +39,8 @@ class Source:
 
     kind: str = ""
     description: str = ""
+    #: The options this source reads (see :class:`Option`); the CLI builds its flags from them.
+    OPTIONS: ClassVar[tuple[Option, ...]] = ()
 
     def __init__(self, uri: str, **options: Any) -> None:
         self.uri = uri

@@ -1,0 +1,39 @@
+"""Content checksums (sha256) of files and folders: provenance, re-ingest detection, weights identity."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes (streamed; about 1 GB/s here)."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def tree_sha256(path: str | os.PathLike, skip_hidden: bool = False) -> str:
+    """sha256 of a file, or of a folder: every file's relative name and bytes, in name order.
+
+    OSError propagates; callers turn it into their own error naming the file.
+    """
+    root = Path(path)
+    if root.is_file():
+        return file_sha256(root)
+    h = hashlib.sha256()
+    files = sorted(f for f in root.rglob("*") if f.is_file())
+    for f in files:
+        rel = f.relative_to(root)
+        if skip_hidden and any(part.startswith(".") for part in rel.parts):
+            continue
+        h.update(str(rel).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def text_sha256(text: str) -> str:
+    """sha256 of a string's UTF-8 bytes (hex)."""
+    return hashlib.sha256(text.encode()).hexdigest()
