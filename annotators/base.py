@@ -4,25 +4,28 @@ An annotator declares what it reads (frames columns, and inputs that may come fr
 frames table or from another annotation, such as depth), how many frames one output needs
 (``window``: 1 = single frames, 2 = pairs t, t+1), its output columns with their codecs,
 its parameters with defaults, and a version. It returns arrays; the engine
-(:mod:`datasets4d.annotate`) reads the windows, encodes and commits the results with
+(:mod:`datasets4d.engine`) reads the windows, encodes and commits the results with
 provenance. Annotators never touch storage.
 """
 
 from __future__ import annotations
 
+import abc
 import hashlib
 import json
 import os
 import re
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
 import numpy as np
 
 from datasets4d.errors import D4DError
+from datasets4d.util.compat import register_torchvision_ops
+from datasets4d.util.hashing import weights_sha256
+from datasets4d.util.plugins import ANNOTATORS, Plugins, check_loaded, load
 
-ENTRY_POINT_GROUP = "datasets4d.annotators"
+ENTRY_POINT_GROUP = ANNOTATORS
 #: Values an input parameter (e.g. ``depth=``) takes besides an annotation name.
 SOURCE_AUTO, SOURCE_FRAMES, SOURCE_NONE = "auto", "frames", "none"
 #: Input kinds the `frames` table can supply itself.
@@ -71,7 +74,7 @@ class EpisodeContext:
         return json.loads(raw) if isinstance(raw, str) else dict(raw)
 
 
-class Annotator:
+class Annotator(abc.ABC):
     """Base class of annotator plugins; subclasses set the class attributes and `process`.
 
     Lifecycle in a worker: ``__init__(**params)`` (cheap, validates), ``setup()`` once per
@@ -131,7 +134,7 @@ class Annotator:
         info: dict[str, Any] = {"model_id": self.model_id, "weights": None, "weights_sha256": None}
         if self.weights_param:
             path = self.weights_path()
-            info.update(weights=path, weights_sha256=sha256_path(path))
+            info.update(weights=path, weights_sha256=weights_sha256(path))
         return info
 
     def weights_path(self) -> str:
@@ -175,7 +178,7 @@ class Annotator:
     def reads(self, episode: dict[str, Any], camera: str) -> dict[str, tuple[str, str]]:
         """Batch key -> (camera, column to read with Dataset.read_window)."""
         out = {c: (camera, c) for c in self.frame_inputs}
-        for key, src in self.sources.items():
+        for key in self.sources:
             col = self.source_column(key)
             if col is not None and not self._source_missing(key, episode):
                 out[key] = (camera, col)
@@ -204,13 +207,13 @@ class Annotator:
     def begin(self, ctx: EpisodeContext) -> None:
         """Start of an (episode, camera): reset per-episode state (e.g. odometry)."""
 
+    @abc.abstractmethod
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
         """Arrays [ctx.count, ...] per output column for frames ctx.start .. ctx.start + ctx.count.
 
         `batch` holds the `reads()` keys for ctx.count frames, plus the next frame when the
         window is 2 and the episode has one (``len(batch[k]) == ctx.count + 1``).
         """
-        raise NotImplementedError
 
     def end(self, ctx: EpisodeContext) -> None:
         """End of an (episode, camera)."""
@@ -222,6 +225,7 @@ class PairAnnotator(Annotator):
     window: ClassVar[int] = 2
 
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
+        """Outputs of each frame of the batch from its pair (t, t+1); `last_frame` where t+1 is missing."""
         outs: dict[str, list[np.ndarray]] = {c: [] for c in self.output_columns()}
         n_have = len(next(iter(batch.values())))
         for i in range(ctx.count):
@@ -273,39 +277,19 @@ def param_hash(payload: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def sha256_path(path: str) -> str:
-    """sha256 of a weights file, or of a folder's files (names and contents, sorted)."""
-    h = hashlib.sha256()
-    files = (
-        [path]
-        if os.path.isfile(path)
-        else sorted(os.path.join(d, f) for d, _, fs in os.walk(path) for f in fs if not f.startswith("."))
-    )
-    for f in files:
-        if f != path:
-            h.update(os.path.relpath(f, path).encode())
-        with open(f, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
-    return h.hexdigest()
-
-
 # ----- registry ----------------------------------------------------------------------------------
 
 
-def load_annotators() -> dict[str, type[Annotator]]:
+def load_annotators() -> Plugins:
     """Installed annotator plugins by name, from the ``datasets4d.annotators`` entry points."""
-    found: dict[str, type[Annotator]] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        cls = ep.load()
-        found[getattr(cls, "name", "") or ep.name] = cls
-    return found
+    return load(ENTRY_POINT_GROUP, Annotator, name_attr="name")
 
 
 def get_annotator(name: str) -> type[Annotator]:
     """The annotator class registered under `name`; AnnotatorError listing the known ones."""
     found = load_annotators()
     if name not in found:
+        check_loaded(found, name)
         raise AnnotatorError(f"unknown annotator {name!r} (installed: {', '.join(sorted(found)) or 'none'})")
     return found[name]
 
@@ -319,35 +303,17 @@ def torch_device(choice: str) -> str:
     return choice
 
 
-def prepare_transformers() -> None:
-    """Make `transformers` importable beside torch 2.13 CPU and keep it offline.
+def import_transformers() -> Any:
+    """`transformers`, offline, with its warnings and download progress bars off (models load from local paths).
 
-    transformers imports torchvision when present; PyPI's torchvision lacks two operator
-    schemas with this torch wheel, so define them first (see ENVIRONMENT.md).
+    transformers imports torchvision when present, so the torchvision operator shim of
+    datasets4d.util.compat is registered first (see ENVIRONMENT.md).
     """
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
-    import torch
-
-    global _TV_LIB
-    if _TV_LIB is None:
-        try:
-            lib = torch.library.Library("torchvision", "DEF")
-            lib.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
-            lib.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
-            _TV_LIB = lib  # the registration lives as long as this object
-        except RuntimeError:
-            _TV_LIB = False  # already defined (torchvision with its own ops, or lerobot_compat)
-
-
-def import_transformers() -> Any:
-    """`transformers`, prepared as above, with its warnings and download progress bars off (models load offline)."""
-    prepare_transformers()
+    register_torchvision_ops()
     import transformers
 
     transformers.logging.set_verbosity_error()
     transformers.logging.disable_progress_bar()
     return transformers
-
-
-_TV_LIB: Any = None

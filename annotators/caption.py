@@ -82,10 +82,12 @@ class MetaCaption(Annotator):
             if isinstance(value, str) and value.strip():
                 return {"text": value.strip(), "source": f"meta.{key}"}
         who = {"human": "a person", "robot": f"a {episode.get('robot_type') or 'robot'}", "sim": "a simulated robot"}
-        text = f"{who.get(episode.get('embodiment'), 'an agent')} in episode {episode.get('name')!r} from {episode.get('source')}"
+        agent = who.get(episode.get("embodiment"), "an agent")
+        text = f"{agent} in episode {episode.get('name')!r} from {episode.get('source')}"
         return {"text": text, "source": "source"}
 
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
+        """The episode's caption record, repeated for every frame of the batch."""
         rec = {**self.caption(ctx.episode, ctx.meta), "segment": [0, ctx.num_frames]}
         buf = encode_caption(rec)
         return {"caption": np.stack([buf] * ctx.count)}
@@ -119,6 +121,7 @@ class VlmCaption(Annotator):
     weights_param: ClassVar[str | None] = "weights"
 
     def validate(self) -> None:
+        """Check segment, frames and visual."""
         if self.p["segment"] < 1 or self.p["frames"] < 1:
             raise AnnotatorError("caption.vlm: segment and frames must be >= 1")
         if self.p["visual"] not in ("video", "images"):
@@ -126,6 +129,7 @@ class VlmCaption(Annotator):
         self.batch_size = self.p["segment"]  # one process() call per segment
 
     def variant_label(self) -> str | None:
+        """The weights folder's name and the non-default parameters (a custom prompt shows as 'prompt')."""
         saved = dict(self.p)
         self.p["weights"], self.p["prompt"] = "", DEFAULT_PROMPT
         try:
@@ -138,9 +142,11 @@ class VlmCaption(Annotator):
         return "-".join(x for x in (name, label) if x) or None
 
     def weights_hint(self) -> str:
+        """What the weights folder must hold."""
         return "a transformers folder with config.json, weights and the processor files, e.g. Qwen3-VL-2B-Instruct"
 
     def model_info(self) -> dict[str, Any]:
+        """Provenance, with the architecture from the weights' config.json as the model id."""
         info = super().model_info()
         try:
             with open(os.path.join(info["weights"], "config.json")) as f:
@@ -151,6 +157,7 @@ class VlmCaption(Annotator):
         return info
 
     def setup(self) -> None:
+        """Load the processor and model from the local weights folder."""
         import_transformers()
         from transformers import AutoModelForImageTextToText, AutoProcessor
 
@@ -205,6 +212,7 @@ class VlmCaption(Annotator):
         return self.processor.batch_decode(out[:, inputs["input_ids"].shape[1] :], skip_special_tokens=True)[0].strip()
 
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
+        """One structured caption for the segment of the batch, repeated for its frames."""
         rgb = batch["rgb"][: ctx.count]
         idx, frames = self.frames_of(rgb)
         answer = self.generate(frames)

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from annotators.base import AnnotatorError, EpisodeContext, PairAnnotator, torch_device
+from datasets4d.util.compat import register_torchvision_ops
 
 FLOW_OUTPUTS = {"flow": {"codec": "flow16"}, "valid": {"codec": "png"}}
 DIS_PRESETS = {
@@ -87,6 +88,7 @@ class _ClassicFlow(PairAnnotator):
 
 
 def grey(rgb: np.ndarray) -> np.ndarray:
+    """Greyscale of an RGB image (what the OpenCV flows take)."""
     return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
 
 
@@ -102,13 +104,16 @@ class DisFlow(_ClassicFlow):
     label_params: ClassVar[tuple[str, ...]] = ("preset",)
 
     def validate(self) -> None:
+        """Check the preset."""
         if self.p["preset"] not in DIS_PRESETS:
             raise AnnotatorError(f"flow.dis: preset must be one of {', '.join(DIS_PRESETS)}, got {self.p['preset']!r}")
 
     def setup(self) -> None:
+        """Create the DIS instance of the preset."""
         self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.p["preset"]])
 
     def estimate(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """DIS flow from a to b."""
         if not hasattr(self, "_dis"):
             self.setup()
         return self._dis.calc(grey(a), grey(b), None)
@@ -133,6 +138,7 @@ class FarnebackFlow(_ClassicFlow):
     }
 
     def estimate(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Farneback flow from a to b."""
         p = self.p
         return cv2.calcOpticalFlowFarneback(
             grey(a), grey(b), None, 0.5, p["levels"], p["winsize"], p["iterations"], p["poly_n"], p["poly_sigma"], 0
@@ -162,11 +168,12 @@ class TorchFlow(PairAnnotator):
     batch_size: ClassVar[int] = 8
 
     def validate(self) -> None:
+        """Check the architecture."""
         if self.p["arch"] not in ("raft_small", "raft_large"):
             raise AnnotatorError(f"flow.torch: arch must be raft_small or raft_large, got {self.p['arch']!r}")
 
     def variant_label(self) -> str | None:
-        # the weights path is not part of the label (its checksum is in the hash)
+        """The non-default parameters, without the weights path (its checksum is in the hash)."""
         saved = self.p["weights"]
         self.p["weights"] = self.params["weights"]
         try:
@@ -175,16 +182,16 @@ class TorchFlow(PairAnnotator):
             self.p["weights"] = saved
 
     def weights_hint(self) -> str:
+        """What the weights file must hold."""
         return f"a torchvision {self.p['arch']} state dict, .pth or .safetensors, e.g. raft_small_C_T_V2-01064c6d.pth"
 
     def model_info(self) -> dict[str, Any]:
+        """Provenance, with the torchvision architecture as the model id."""
         return {**super().model_info(), "model_id": f"torchvision.{self.p['arch']}"}
 
     def setup(self) -> None:
-
-        from annotators.base import prepare_transformers
-
-        prepare_transformers()  # torchvision needs the same operator shim as transformers
+        """Load the RAFT weights onto the device."""
+        register_torchvision_ops()  # torchvision needs the operator shim (datasets4d.util.compat)
         from torchvision.models import optical_flow
 
         path = self.weights_path()
@@ -200,6 +207,7 @@ class TorchFlow(PairAnnotator):
         self.model = model.eval().to(self.device)
 
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
+        """Flow and validity of every frame's pair, inferred in batches of pairs."""
         rgb = batch["rgb"]
         pairs = [(i, i + 1) for i in range(min(ctx.count, len(rgb) - 1))]
         wanted = pairs + ([(j, i) for i, j in pairs] if self.p["fb_check"] else [])
@@ -239,6 +247,7 @@ class TorchFlow(PairAnnotator):
         return out
 
     def last_frame(self, a: dict) -> dict[str, np.ndarray]:  # process() handles the last frame itself
+        """Never called: process() handles the last frame itself."""
         raise NotImplementedError
 
 

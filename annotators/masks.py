@@ -43,7 +43,10 @@ def mask_iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) 
 def motion_threshold(
     threshold: float, flow_noise_px: float, depth: np.ndarray | None, K: np.ndarray | None
 ) -> float | np.ndarray:
-    """Per-pixel threshold max(threshold, flow_noise_px * Z / f): a flow error of e px moves a point at depth Z by ~e Z / f."""
+    """Per-pixel threshold max(threshold, flow_noise_px * Z / f).
+
+    A flow error of e px moves a point at depth Z by about e Z / f.
+    """
     if depth is None or K is None or flow_noise_px <= 0 or not np.isfinite(K).all():
         return threshold
     return np.maximum(threshold, flow_noise_px * np.asarray(depth, np.float64) / float(K[0, 0]))
@@ -71,6 +74,7 @@ class DynamicMask(Annotator):
     batch_size: ClassVar[int] = 32
 
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
+        """Dynamic and valid masks of every frame."""
         dyn, val = [], []
         for i, motion in enumerate(batch["sceneflow"]):
             depth = batch["depth"][i] if "depth" in batch else None

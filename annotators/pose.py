@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from annotators.base import Annotator, AnnotatorError, EpisodeContext, Input, SkipEpisode
-from annotators.sceneflow import unproject
+from datasets4d.util.geometry import unproject
 
 
 def depth_cloud(depth: np.ndarray, K: np.ndarray, stride: int, min_range: float, max_range: float) -> np.ndarray:
@@ -130,18 +130,22 @@ class KissIcpPose(Annotator):
 
     @property
     def model_id(self) -> str:  # type: ignore[override]
+        """KISS-ICP and its installed version."""
         from importlib.metadata import version
 
         return f"kiss-icp {version('kiss-icp')}"
 
     def model_info(self) -> dict[str, Any]:
+        """Provenance, with the KISS-ICP version as the model id."""
         return {**super().model_info(), "model_id": self.model_id}
 
     def check_dataset(self, episodes: list[dict[str, Any]]) -> None:
+        """Skip the dataset when depth must come from the frames and none has any."""
         if self.inputs.get("depth") == "frames" and not any(e.get("has_depth") for e in episodes):
             raise SkipEpisode("no episode has depth; KISS-ICP needs depth (add depth.stereo or depth.mono first)")
 
     def begin(self, ctx: EpisodeContext) -> None:
+        """A fresh KISS-ICP odometry, configured for depth-camera scale, for the episode."""
         from kiss_icp.config import load_config
         from kiss_icp.kiss_icp import KissICP
 
@@ -156,10 +160,12 @@ class KissIcpPose(Annotator):
         self.previous: tuple[np.ndarray, np.ndarray] | None = None  # grey image and depth of the last frame
 
     def validate(self) -> None:
+        """Check the init parameter."""
         if self.p["init"] not in ("visual", "velocity"):
             raise AnnotatorError(f"pose.kissicp: init must be visual or velocity, got {self.p['init']!r}")
 
     def process(self, batch: dict[str, np.ndarray], ctx: EpisodeContext) -> dict[str, np.ndarray]:
+        """Pose, quality flag and point count of every frame, registered in order."""
         poses, oks, counts = [], [], []
         for i in range(ctx.count):
             K = batch["intrinsics"][i]

@@ -15,26 +15,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from annotators.base import Input, PairAnnotator, SkipEpisode
+from datasets4d.util.geometry import pixel_grid, unproject
 
 # float16: ~0.01 mm rounding on centimetre motions, half the bytes and half the zlib time of float32
 RAW_F16 = {"codec": "raw", "dtype": "float16", "compress": True}
-
-
-def pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """U (column) and v (row) coordinates of every pixel centre, float64."""
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    return u, v
-
-
-def unproject(depth: np.ndarray, K: np.ndarray, u: np.ndarray | None = None, v: np.ndarray | None = None) -> np.ndarray:
-    """Camera-frame points D K^-1 [u, v, 1] (HxWx3 float64); NaN where depth <= 0 or not finite."""
-    if u is None or v is None:
-        u, v = pixel_grid(*depth.shape[:2])
-    z = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float64)
-    K = np.asarray(K, np.float64)
-    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0]
-    y = (v - K[1, 2]) / K[1, 1]
-    return np.stack([x * z, y * z, z], axis=-1)
 
 
 def sample_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray, edge_tol: float = 0.05) -> np.ndarray:
@@ -126,12 +110,14 @@ class SceneFlow(PairAnnotator):
     batch_size: ClassVar[int] = 16
 
     def output_columns(self) -> dict[str, dict]:
+        """Scene flow, and object motion when a pose input is resolved."""
         cols = {"sceneflow": RAW_F16}
         if self.inputs.get("pose", "none") != "none":
             cols["object_motion"] = RAW_F16
         return cols
 
     def process_pair(self, a: dict, b: dict, t: int) -> dict[str, np.ndarray]:
+        """Scene flow (and object motion) of frame t from the pair t, t+1."""
         K_t, K_t1 = a["intrinsics"], b["intrinsics"]
         if not (np.isfinite(K_t).all() and np.isfinite(K_t1).all()):
             raise SkipEpisode(f"frame {t} has no camera intrinsics")
@@ -146,5 +132,6 @@ class SceneFlow(PairAnnotator):
         return out
 
     def last_frame(self, a: dict) -> dict[str, np.ndarray]:
+        """All-NaN outputs for the episode's last frame."""
         h, w = a["depth"].shape
         return {c: np.full((h, w, 3), np.nan, np.float32) for c in self.output_columns()}

@@ -28,12 +28,13 @@ import cv2
 import numpy as np
 
 import datasets4d as d4d
-from annotators.depth import StereoDepth, depth_metrics, disparity_to_depth, sgbm_disparity
+from annotators.depth.metrics import depth_metrics
+from annotators.depth.stereo import StereoDepth, disparity_to_depth, sgbm_disparity
 from annotators.flow import DIS_PRESETS, DisFlow, FarnebackFlow, aepe
 from annotators.masks import mask_iou
 from annotators.pose import relative_pose_error
 from annotators.sceneflow import epe3d
-from datasets4d.engine.annotate import annotate
+from datasets4d.engine.local import annotate
 from datasets4d.format.records import EpisodeData, FrameData
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -44,7 +44,7 @@ import numpy as np
 
 import datasets4d as d4d
 from datasets4d.codecs import from_spec
-from datasets4d.sources.video.source import file_sha256
+from datasets4d.util.hashing import file_sha256
 
 VIDEO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "video" / "sam2_bedroom" / "bedroom.mp4"
 SIZES = {"480p": (854, 480), "720p": (1280, 720)}
@@ -117,7 +117,7 @@ def write_ros2_bag(
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from datasets4d.sources.ros.messages import MessageBuilder
+    from datasets4d.testing.ros import MessageBuilder
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     mb = MessageBuilder(ts)
@@ -149,7 +149,7 @@ def bag_decode(path: Path) -> int:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    from datasets4d.sources.ros.messages import decode_compressed_image, decode_raw_image
+    from datasets4d.sources.ros.images import decode_compressed_image, decode_raw_image
 
     n = 0
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as r:

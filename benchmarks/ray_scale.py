@@ -88,7 +88,7 @@ def main() -> None:
     import ray
 
     import datasets4d as d4d
-    from datasets4d.engine.annotate import annotate
+    from datasets4d.engine.local import annotate
     from datasets4d.engine.ray_annotate import annotate_ray
     from datasets4d.engine.ray_ingest import ingest_ray
 

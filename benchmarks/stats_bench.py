@@ -10,7 +10,7 @@ library's own `commit_tables`:
   whose rgb/depth blobs are one tiny valid 8x8 JPEG / depth PNG shared by every row;
 * `annotations/flow.gt`: 1 M key rows with one tiny flow PNG;
 * `episodes`: one row per episode whose `summary` is produced by the real summary
-  classes (datasets4d.summary) fed the episode's 500 state/action vectors and a few
+  classes (datasets4d.summaries) fed the episode's 500 state/action vectors and a few
   realistic 120x160 depth, RGB and flow maps, so summaries have the size and structure
   ingest writes (1024-bin sketches per dimension, RGB histograms, depth/flow sketches).
 
@@ -41,12 +41,16 @@ import pyarrow as pa
 from lance.fragment import write_fragments
 
 import datasets4d as d4d
+from datasets4d.analysis.lerobot_stats import lerobot_stats
+from datasets4d.analysis.merge import QKEYS, QUANTILES
+from datasets4d.analysis.stats import compute_stats
 from datasets4d.codecs import from_spec
-from datasets4d.core.dataset import annotation_table_schema, now_iso
-from datasets4d.core.writer import commit_tables
+from datasets4d.core.commit import commit_tables
+from datasets4d.format.card import annotation_table_schema, now_iso
 from datasets4d.format.schema import EPISODES_SCHEMA, FRAMES_SCHEMA
-from datasets4d.summaries.stats import QKEYS, QUANTILES, compute_stats, lerobot_stats
-from datasets4d.summaries.summary import AnnotationSummary, ChannelHistogram, EpisodeSummary
+from datasets4d.summaries.annotation import AnnotationSummary
+from datasets4d.summaries.episode import EpisodeSummary
+from datasets4d.summaries.kinds import ChannelHistogram
 
 SOURCES = [
     ("rosbag", "robot", "franka", True),

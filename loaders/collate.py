@@ -41,6 +41,7 @@ class Arena:
         self._owners: dict[int, tuple[np.ndarray, Any]] = {}
 
     def empty(self, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+        """An uninitialised array of this shape and dtype: pooled or fresh shared memory in workers, else numpy."""
         shape = tuple(int(s) for s in shape)
         nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
         if self.pool is not None and nbytes >= MIN_POOLED_BYTES:

@@ -68,6 +68,7 @@ class EpochOrder:
 
     @property
     def group_names(self) -> list[str]:
+        """The mixing groups' names, in order."""
         return [g for g, _ in self.groups]
 
     def __len__(self) -> int:

@@ -145,6 +145,7 @@ def _error_class(name: str) -> type:
 
 
 def main() -> None:
+    """The probe process: a request as JSON on stdin, the facts (or the error) as JSON on stdout."""
     from datasets4d.errors import D4DError
 
     req = json.loads(sys.stdin.read())

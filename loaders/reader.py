@@ -2,9 +2,10 @@
 
 `Dataset.read_window` serves one window at a time; a loader reads B clips at once, so it
 gathers every row the batch needs (video packets from each clip's keyframe, depth,
-vectors, annotations), takes them in one sorted call per table, and decodes RGB
-directly into the batch buffer. The dataset is opened lazily in the process that reads
-(a DataLoader worker), never inherited across a fork: Lance is not fork-safe.
+vectors, annotations), takes them in one sorted call per table, and has the codecs decode
+RGB directly into the batch buffer (VideoCodec.decode_into for video). The dataset is
+opened lazily in the process that reads (a DataLoader worker), never inherited across a
+fork: Lance is not fork-safe.
 """
 
 from __future__ import annotations
@@ -14,11 +15,10 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-import av
 import numpy as np
 import pyarrow as pa
 
-from datasets4d.codecs.video import i420_to_rgb
+from datasets4d.codecs.base import CodecError
 from datasets4d.core.dataset import Dataset, open_dataset
 from loaders.errors import LoaderError
 from loaders.sampling import ClipIndex
@@ -52,6 +52,7 @@ class LazyDataset:
         self._pid = -1
 
     def get(self) -> Dataset:
+        """The dataset, opened in this process on first use."""
         if self._ds is None or self._pid != os.getpid():
             self._ds = open_dataset(self.uri)
             self._pid = os.getpid()
@@ -97,6 +98,7 @@ class ClipReader:
 
     @property
     def ds(self) -> Dataset:
+        """The dataset, opened lazily in the reading process."""
         return self.lazy.get()
 
     # ----- frames per key ----------------------------------------------------------------------
@@ -159,7 +161,7 @@ class ClipReader:
         ((w, h),) = wh
         out = alloc((B, L, h, w, 3), np.uint8)
         if codec.kind == "video":
-            self._decode_video(codec, seg, frames, out, w, h)
+            self._decode_video(codec, seg, frames, out)
         else:
             rows = idx.rows(seg, frames)
             uniq, inv = np.unique(rows, return_inverse=True)
@@ -171,7 +173,7 @@ class ClipReader:
                 out[flat // L, flat % L] = decoded[u]
         return out
 
-    def _decode_video(self, codec, seg: np.ndarray, frames: np.ndarray, out: np.ndarray, w: int, h: int) -> None:
+    def _decode_video(self, codec, seg: np.ndarray, frames: np.ndarray, out: np.ndarray) -> None:
         """Decode, per clip and GOP, from the keyframe to the last frame wanted, into `out` in place."""
         idx, gop = self.plan.index, codec.gop
         runs = []  # (clip, keyframe, last frame, {offset in run: [clip positions]})
@@ -184,34 +186,14 @@ class ClipReader:
         rows = [idx.rows(seg[b], np.arange(k, last + 1)) for b, k, last, _ in runs]
         uniq = np.unique(np.concatenate(rows))
         blobs = _blobs(self.ds.frames.take(uniq.tolist(), columns=["rgb"]), "rgb")
-        scratch = np.empty((w + w % 2) * (h + h % 2) * 3 // 2, np.uint8)  # I420 of the even-padded coded frame
         for (b, key, last, wanted), r in zip(runs, rows):
-            packets = [blobs[i] for i in np.searchsorted(uniq, r)]
             try:
-                self._decode_run(codec, packets, wanted, out[b], scratch)
-            except (av.FFmpegError, ValueError) as e:
+                codec.decode_into([blobs[i] for i in np.searchsorted(uniq, r)], out[b], wanted)
+            except CodecError as e:
                 ep = int(idx.episode[seg[b]])
                 raise LoaderError(
                     f"{self.plan.uri}: episode {ep} frames {key}-{last}: cannot decode {codec.name} ({e})"
                 ) from None
-
-    @staticmethod
-    def _decode_run(codec, packets: list, wanted: dict[int, list[int]], dst: np.ndarray, scratch: np.ndarray) -> None:
-        ctx = av.CodecContext.create(codec.decoder_name, "r")
-        ctx.thread_count = 1
-        count = 0
-        for data in [*packets, None]:
-            for frame in ctx.decode(None if data is None else av.Packet(data)):
-                ts = wanted.get(count)
-                if ts:
-                    if scratch.size != frame.width * frame.height * 3 // 2:
-                        scratch = np.empty(frame.width * frame.height * 3 // 2, np.uint8)
-                    i420_to_rgb(frame, scratch, dst[ts[0]])
-                    for t in ts[1:]:
-                        dst[t] = dst[ts[0]]
-                count += 1
-        if count != len(packets):
-            raise ValueError(f"{len(packets)} packets gave {count} frames")
 
     # ----- per-frame columns -------------------------------------------------------------------
 
@@ -272,9 +254,8 @@ class ClipReader:
         ann, col = ann_col
         first = self._annotation_first(ann)[seg]
         if (first < 0).any():
-            raise LoaderError(
-                f"{self.plan.uri}: annotation {ann!r} does not cover episode {int(self.plan.index.episode[seg[first < 0][0]])}"
-            )
+            ep = int(self.plan.index.episode[seg[first < 0][0]])
+            raise LoaderError(f"{self.plan.uri}: annotation {ann!r} does not cover episode {ep}")
         rows = first[:, None] + frames
         uniq, inv = np.unique(rows, return_inverse=True)
         codec = self.ds.codec(f"{ann}/{col}")

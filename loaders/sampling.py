@@ -13,6 +13,8 @@ from typing import Sequence
 
 import numpy as np
 
+from datasets4d.format.layout import frame_row
+
 FIELDS = (
     "episode",
     "camera",
@@ -72,7 +74,7 @@ class ClipIndex:
         """Rows of `frames` for (segment, frame) pairs; seg's axes lead frames' (seg [B], frames [B, L])."""
         seg, frames = np.asarray(seg), np.asarray(frames)
         s = seg.reshape(seg.shape + (1,) * (frames.ndim - seg.ndim))
-        return self.row_offset[s] + frames * self.num_cameras[s] + self.camera_pos[s]
+        return frame_row(self.row_offset[s], frames, self.num_cameras[s], self.camera_pos[s])
 
 
 def clip_offsets(clip_len: int, frame_step: int) -> np.ndarray:

@@ -36,6 +36,7 @@ class LoaderState:
     version: int = STATE_VERSION
 
     def to_dict(self) -> dict[str, Any]:
+        """The state as a plain dict (what state_dict() returns)."""
         return asdict(self)
 
     @classmethod

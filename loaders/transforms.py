@@ -78,6 +78,7 @@ class Resize:
     width: int
 
     def __call__(self, sample: dict[str, Any], rng: np.random.Generator | None = None) -> dict[str, Any]:
+        """Resize the images of one clip and scale its intrinsics and flow."""
         ref = next(sample[k] for k in _image_keys(sample))
         h, w = ref.shape[1:3]
         sx, sy = self.width / w, self.height / h
@@ -108,9 +109,11 @@ class Crop:
     left: int = 0
 
     def box(self, h: int, w: int, rng: np.random.Generator | None) -> tuple[int, int]:
+        """The crop's (top, left) for images of h x w."""
         return self.top, self.left
 
     def __call__(self, sample: dict[str, Any], rng: np.random.Generator | None = None) -> dict[str, Any]:
+        """Crop the images of one clip and move its principal point."""
         ref = next(sample[k] for k in _image_keys(sample))
         h, w = ref.shape[1:3]
         if self.height > h or self.width > w:
@@ -131,6 +134,7 @@ class CenterCrop(Crop):
     """Crop the centre (height, width) of every image."""
 
     def box(self, h: int, w: int, rng: np.random.Generator | None) -> tuple[int, int]:
+        """The centred (top, left) for images of h x w."""
         return (h - self.height) // 2, (w - self.width) // 2
 
 
@@ -139,6 +143,7 @@ class RandomCrop(Crop):
     """Crop (height, width) at a place drawn per clip from the loader's deterministic generator."""
 
     def box(self, h: int, w: int, rng: np.random.Generator | None) -> tuple[int, int]:
+        """A (top, left) drawn from `rng` for images of h x w."""
         rng = rng or np.random.default_rng()
         return int(rng.integers(0, h - self.height + 1)), int(rng.integers(0, w - self.width + 1))
 

@@ -28,7 +28,8 @@ def problems(path: Path) -> list[str]:
             first = min([node.lineno] + [d.lineno for d in node.decorator_list])
             length = node.end_lineno - first + 1
             if length > MAX_FUNCTION_LINES:
-                out.append(f"{path}:{node.lineno}: function {node.name} is {length} lines (at most {MAX_FUNCTION_LINES})")
+                limit = f"(at most {MAX_FUNCTION_LINES})"
+                out.append(f"{path}:{node.lineno}: function {node.name} is {length} lines {limit}")
     return out
 
 

@@ -13,7 +13,7 @@ from typing import Iterator
 
 import pytest
 
-from datasets4d.engine.ray_annotate import LOCAL_CLUSTER_ENV
+from datasets4d.engine.ray_cluster import LOCAL_CLUSTER_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
@@ -72,7 +72,7 @@ def shared_data() -> Path:
 @pytest.fixture(scope="module")
 def small_ds(tmp_path_factory) -> str:
     """A 3-episode synthetic dataset (H.264 RGB, exact depth and flow), written once per module."""
-    from datasets4d.engine import ingest
+    from datasets4d.engine.ingest import ingest
 
     path = str(tmp_path_factory.mktemp("ds") / "small")
     ingest([SMALL_URI], path, progress=False)
@@ -86,7 +86,7 @@ NO_FLOW_URI = "synthetic://tabletop?episodes=2&frames=8&seed=3&size=32x24&gt=mas
 
 def ingested(tmp_path_factory, name: str, uri: str) -> str:
     """A dataset written once per test session (shared by the trainer test modules)."""
-    from datasets4d.engine import ingest
+    from datasets4d.engine.ingest import ingest
 
     path = tmp_path_factory.getbasetemp() / f"trainers-{name}"
     if not (path / "dataset.json").exists():
@@ -129,6 +129,9 @@ def ray_cluster():
 
 @pytest.fixture
 def fresh_ray_cluster():
-    """A local Ray cluster for one test: fault tests kill drivers and workers, and what is left of them must not reach the next."""
+    """A local Ray cluster for one test.
+
+    Fault tests kill drivers and workers, and what is left of them must not reach the next test.
+    """
     with local_ray_cluster() as ray:
         yield ray

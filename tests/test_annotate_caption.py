@@ -6,7 +6,7 @@ import pytest
 
 import datasets4d as d4d
 from annotators.caption import CAPTION_BYTES, DEFAULT_PROMPT, decode_caption, encode_caption, parse_structured
-from datasets4d.engine.annotate import annotate
+from datasets4d.engine.local import annotate
 
 URI = "synthetic://tabletop?episodes=2&frames=7&seed=41&size=96x64"
 

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 import datasets4d as d4d
-from annotators.depth import align_to_metric, depth_metrics, robust_fit
-from datasets4d.engine.annotate import annotate
+from annotators.depth.metrics import depth_metrics
+from annotators.depth.mono import align_to_metric, robust_fit
+from datasets4d.engine.local import annotate
 from datasets4d.format.records import EpisodeData, FrameData
 
 MOTORCYCLE = {"f": 994.978, "cx": 311.193, "cy": 254.877, "doffs": 31.086, "baseline_m": 0.193001}
@@ -25,7 +26,7 @@ def test_sensor_depth_passes_through_with_holes(tmp_path):
     keep = sensor <= 2.0
     assert np.abs(out[keep] - sensor[keep]).max() <= 0.0006  # depth16: +-0.5 mm
     assert (out[~keep] == 0).all() and (~keep).any()  # out of range -> hole (0)
-    from annotators.depth import SensorDepth
+    from annotators.depth.sensor import SensorDepth
 
     d = np.array([[1.0, 1.0, 3.0], [1.0, np.nan, 1.0]], np.float32)
     clean = SensorDepth(scale=0.5, edge_jump=0.5).clean(d)

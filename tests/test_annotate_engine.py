@@ -19,7 +19,9 @@ import datasets4d as d4d
 from annotators import base
 from annotators.flow import DisFlow
 from datasets4d.codecs import from_spec
-from datasets4d.engine.annotate import annotate, annotate_episode, plan
+from datasets4d.engine.local import annotate
+from datasets4d.engine.plan import plan
+from datasets4d.engine.worker import annotate_episode
 from datasets4d.format.schema import SUMMARIES_TABLE
 
 URI = "synthetic://tabletop?episodes=3&frames=6&seed=11&size=96x64&gt=flow,sceneflow"

@@ -8,7 +8,7 @@ import pytest
 
 import datasets4d as d4d
 from annotators.flow import DisFlow, FarnebackFlow, aepe
-from datasets4d.engine.annotate import annotate
+from datasets4d.engine.local import annotate
 
 URI = "synthetic://tabletop?episodes=2&frames=6&seed=21&size=160x120&gt=flow"
 
@@ -90,9 +90,9 @@ def test_flow_torch_random_raft_through_the_engine(flow_ds, tmp_path):
     assert rep.name == "flow.torch@raft_small-fb_check=False-iters=2-pairs_per_batch=3" and rep.done == [0], rep
     ds = d4d.open_dataset(flow_ds)
     prov = ds.annotations()[rep.name]["provenance"]
-    from annotators.base import sha256_path
+    from datasets4d.util.hashing import weights_sha256
 
-    assert prov["weights"] == str(weights) and prov["weights_sha256"] == sha256_path(str(weights))
+    assert prov["weights"] == str(weights) and prov["weights_sha256"] == weights_sha256(str(weights))
     assert prov["model_id"] == "torchvision.raft_small"
     win = ds.read_window(0, "cam0", 0, 6, [f"{rep.name}/flow", f"{rep.name}/valid"])
     flow = win[f"{rep.name}/flow"]

@@ -11,7 +11,7 @@ import datasets4d as d4d
 from annotators.masks import mask_iou
 from annotators.pose import relative_pose_error
 from annotators.sceneflow import epe3d
-from datasets4d.engine.annotate import annotate
+from datasets4d.engine.local import annotate
 
 GT_URI = "synthetic://tabletop?episodes=2&frames=6&seed=31&size=96x64&gt=flow,sceneflow,mask"
 
@@ -38,8 +38,9 @@ def test_exact_depth_and_flow_give_exact_scene_flow(gt_ds):
             [f"{rep.name}/sceneflow", f"{rep.name}/object_motion", "sceneflow.gt/sceneflow", "mask.gt/dynamic"],
         )
         m = epe3d(win[f"{rep.name}/sceneflow"], win["sceneflow.gt/sceneflow"])
+        epe_mm = m["epe3d_m"] * 1000
         print(
-            f"episode {e}: exact inputs EPE3D {m['epe3d_m'] * 1000:.3f} mm, Acc3DS {m['acc3ds']:.3f}, coverage {m['coverage']:.3f}"
+            f"episode {e}: exact inputs EPE3D {epe_mm:.3f} mm, Acc3DS {m['acc3ds']:.3f}, coverage {m['coverage']:.3f}"
         )
         assert m["epe3d_m"] < 0.001 and m["acc3ds"] == 1.0 and m["coverage"] > 0.95  # depth16 / flow16 rounding only
         assert np.isnan(win[f"{rep.name}/sceneflow"][-1]).all()
@@ -96,13 +97,12 @@ def test_estimated_flow_scene_flow_and_dynamic_masks(gt_ds):
 def test_kissicp_on_synthetic_scenes(tmp_path):
     path = str(tmp_path / "ds")
     d4d.ingest(["synthetic://tabletop?episodes=1&frames=6&seed=3&size=320x240"], path, progress=False)
-    rep = annotate(path, ["pose.kissicp"], progress=False)[0]
+    annotate(path, ["pose.kissicp"], progress=False)
     ds = d4d.open_dataset(path)
     win = ds.read_window(0, "cam0", 0, 6, ["pose", "pose.kissicp/pose", "pose.kissicp/ok", "pose.kissicp/points"])
     m = relative_pose_error(win["pose.kissicp/pose"], win["pose"])
-    print(
-        f"pose.kissicp synthetic RPE {m['rpe_trans_cm']:.2f} cm / {m['rpe_rot_deg']:.3f} deg (GT step {m['gt_step_cm']:.2f} cm)"
-    )
+    rpe = f"{m['rpe_trans_cm']:.2f} cm / {m['rpe_rot_deg']:.3f} deg"
+    print(f"pose.kissicp synthetic RPE {rpe} (GT step {m['gt_step_cm']:.2f} cm)")
     assert m["rpe_trans_cm"] < 0.5 and m["rpe_rot_deg"] < 0.3
     assert win["pose.kissicp/ok"].all() and (win["pose.kissicp/points"] > 200).all()
     assert np.allclose(win["pose.kissicp/pose"][0], np.eye(4))  # world = the first camera
@@ -110,7 +110,7 @@ def test_kissicp_on_synthetic_scenes(tmp_path):
 
 
 def ingest_slambook(root: Path, path: str) -> np.ndarray:
-    """Ingest slambook2's 5 RGB-D frames (the images source reads color/, depth/ in mm and pose.txt); the GT c2w poses."""
+    """Ingest slambook2's 5 RGB-D frames (the images source reads color/, depth/ in mm, pose.txt): GT c2w poses."""
     d4d.ingest([str(root)], path, intrinsics="518,519,325.5,253.5", progress=False)
     return d4d.open_dataset(path).read_window(0, "cam0", 0, 5, ["pose"])["pose"]
 
@@ -121,9 +121,8 @@ def test_kissicp_on_real_rgbd_frames(shared_data, tmp_path):
     annotate(path, ["pose.kissicp"], progress=False)
     est = d4d.open_dataset(path).read_window(0, "cam0", 0, 5, ["pose.kissicp/pose"])["pose.kissicp/pose"]
     m = relative_pose_error(est, gt)
-    print(
-        f"pose.kissicp slambook2 RPE {m['rpe_trans_cm']:.2f} cm / {m['rpe_rot_deg']:.2f} deg (GT step {m['gt_step_cm']:.1f} cm)"
-    )
+    rpe = f"{m['rpe_trans_cm']:.2f} cm / {m['rpe_rot_deg']:.2f} deg"
+    print(f"pose.kissicp slambook2 RPE {rpe} (GT step {m['gt_step_cm']:.1f} cm)")
     assert (
         m["rpe_trans_cm"] < 8.0 and m["rpe_rot_deg"] < 1.5
     )  # steps of ~50 cm and 15 deg: the visual first guess matters

@@ -332,6 +332,25 @@ def test_video_decode_from_any_keyframe_is_bit_identical(stream):
     assert not codec.is_keyframe(17) and codec.segment_start(47) == 32
 
 
+def test_video_decode_into_fills_chosen_rows_of_a_buffer(stream):
+    """The loaders' batched form: frames of one segment into chosen rows (any order, repeats), the rest untouched."""
+    codec, packets = stream
+    full = codec.decode(packets)
+    run = packets[16:32]
+    out = np.zeros((6,) + full.shape[1:], np.uint8)
+    codec.decode_into(run, out, {9: [0], 2: [1, 4], 15: [5]})
+    for row, frame in ((0, 25), (1, 18), (4, 18), (5, 31)):
+        np.testing.assert_array_equal(out[row], full[frame])
+    assert not out[2].any() and not out[3].any()
+    small = np.zeros((2, 100, 120, 3), np.uint8)  # smaller than the coded size: cropped
+    codec.decode_into(run, small, {0: [1]})
+    np.testing.assert_array_equal(small[1], full[16, :100, :120])
+    with pytest.raises(CodecError, match="asked for"):
+        codec.decode_into(run, np.zeros((1, 481, 640, 3), np.uint8), {0: [0]})
+    with pytest.raises(CodecError, match=codec.name):
+        codec.decode_into(packets[17:24], out, {0: [0]})  # does not start at a keyframe
+
+
 def test_video_corrupt_packets_raise(stream):
     codec, packets = stream
     key = packets[16]

@@ -10,8 +10,8 @@ from conftest import SMALL_URI
 
 import datasets4d as d4d
 from datasets4d.errors import DatasetNotFound, FormatVersionError, SchemaMismatch, WindowError, WriterBusy
+from datasets4d.sources.synthetic.render import render_episode
 from datasets4d.sources.synthetic.source import SyntheticSource
-from datasets4d.sources.synthetic.tabletop import render_episode
 
 
 def test_window_matches_source(small_ds):

@@ -15,7 +15,7 @@ URI = "synthetic://tabletop?episodes=3&frames=12&seed=7&size=96x64&gt=flow"
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    from datasets4d.engine import ingest
+    from datasets4d.engine.ingest import ingest
 
     root = tmp_path_factory.mktemp("lerobot")
     ds = str(root / "ds")

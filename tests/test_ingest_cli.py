@@ -14,7 +14,7 @@ import datasets4d as d4d
 from datasets4d.errors import SourceError, UnknownScheme
 from datasets4d.sources.base import resolve_source
 from datasets4d.sources.images.source import ImagesSource
-from datasets4d.sources.lerobot import LeRobotSource
+from datasets4d.sources.lerobot.source import LeRobotSource
 from datasets4d.sources.video.source import VideoSource
 
 BEDROOM = Path("video/sam2_bedroom/bedroom.mp4")

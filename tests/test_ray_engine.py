@@ -10,15 +10,9 @@ import numpy as np
 import pytest
 
 import datasets4d as d4d
-from datasets4d.engine.annotate import annotate
-from datasets4d.engine.ray_annotate import (
-    Resources,
-    annotate_ray,
-    pool_size,
-    stage_resources,
-    task_memory_peak,
-    task_memory_start,
-)
+from datasets4d.engine.local import annotate
+from datasets4d.engine.ray_annotate import Resources, annotate_ray, pool_size, stage_resources
+from datasets4d.engine.ray_cluster import task_memory_peak, task_memory_start
 from datasets4d.engine.ray_ingest import ingest_ray
 
 SYNTH = "synthetic://tabletop?episodes=3&frames=12&seed=21&size=96x64&gt=flow,mask"
@@ -114,7 +108,7 @@ def test_learned_annotator_runs_on_an_actor_pool_loading_its_model_once(ray_clus
 
 
 def test_resources_come_from_the_plugin_and_overrides():
-    from annotators.depth import MonoDepth
+    from annotators.depth.mono import MonoDepth
     from annotators.flow import DisFlow
 
     cpu_only, gpus = {"CPU": 8.0, "GPU": 0.0}, {"CPU": 16.0, "GPU": 2.0}

@@ -16,7 +16,7 @@ import pytest
 from conftest import run_d4d
 
 import datasets4d as d4d
-from datasets4d.engine.annotate import annotate
+from datasets4d.engine.local import annotate
 from datasets4d.engine.ray_annotate import annotate_ray
 from datasets4d.engine.ray_ingest import ingest_ray
 
@@ -98,7 +98,7 @@ def test_worker_killed_mid_annotation_is_retried_and_the_result_is_identical(fre
 
 
 def test_actor_killed_mid_episode_is_restarted_and_the_result_is_identical(fresh_ray_cluster, tmp_path):
-    """A learned annotator's actor SIGKILLed inside an episode: Ray restarts it, the call is retried, nothing differs."""
+    """A learned annotator's actor SIGKILLed inside an episode: Ray restarts it, retries the call; nothing differs."""
     pytest.importorskip("transformers")
     from annotators.models.random_init import depth_anything
 
@@ -147,15 +147,15 @@ def _ray_processes() -> str:
         except OSError:
             continue
         if title.startswith("ray::") and _descends_from(pid, os.getpid()):
-            lines.append(
-                f"pid {pid} {title} state {fields[0]} cpu {(int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK'):.1f} s"
-            )
+            cpu_s = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            lines.append(f"pid {pid} {title} state {fields[0]} cpu {cpu_s:.1f} s")
     return "; ".join(lines) or "none"
 
 
 def _start_driver(cmd: list[str], log: Path) -> subprocess.Popen:
-    """Start a driver process, its stderr to a file: a pipe nobody reads would block it once full (Ray forwards
-    every worker's output to the driver's stderr).
+    """Start a driver process, its stderr to a file.
+
+    A pipe nobody reads would block it once full (Ray forwards every worker's output to the driver's stderr).
     """
     with open(log, "wb") as err:
         return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
@@ -238,7 +238,10 @@ DRIVER = r"""
 import sys
 from datasets4d.engine.ray_ingest import ingest_ray
 path, address, uris = sys.argv[1], sys.argv[2], sys.argv[3:]
-ingest_ray(uris, path, progress=False, address=address, workers=1, commit_every=1, columns={"rgb": {"codec": "jpeg", "quality": 90}})
+ingest_ray(
+    uris, path, progress=False, address=address, workers=1, commit_every=1,
+    columns={"rgb": {"codec": "jpeg", "quality": 90}},
+)
 """
 
 

@@ -1,6 +1,7 @@
-"""`d4d record zenoh/KEY`: a real publisher process sends rendered tabletop frames over zenoh on
-127.0.0.1 (no multicast scouting) to a real recorder process; the recorded dataset must hold what
-was sent. One test stops the recorder with SIGINT and checks that what arrived was committed.
+"""`d4d record zenoh/KEY`: a real publisher process sends rendered tabletop frames to a real recorder process.
+
+They talk over zenoh on 127.0.0.1 (no multicast scouting); the recorded dataset must hold what was
+sent. One test stops the recorder with SIGINT and checks that what arrived was committed.
 """
 
 from __future__ import annotations
@@ -17,12 +18,14 @@ import numpy as np
 import pytest
 
 import datasets4d as d4d
-from datasets4d.sources.synthetic.tabletop import render_episode
-from datasets4d.sources.zenoh.recorder import RAW_HEADER, ZenohRecorder, decode_raw, encode_raw, zenoh_config
+from datasets4d.sources.synthetic.render import render_episode
+from datasets4d.sources.zenoh.config import zenoh_config
+from datasets4d.sources.zenoh.raw import RAW_HEADER, decode_raw, encode_raw
+from datasets4d.sources.zenoh.recorder import ZenohRecorder
 
 ROOT = Path(__file__).resolve().parents[1]
 D4D = [sys.executable, "-m", "datasets4d.cli"]
-PUBLISH = [sys.executable, "-m", "datasets4d.sources.zenoh.recorder", "publish"]
+PUBLISH = [sys.executable, "-m", "datasets4d.testing.zenoh", "publish"]
 FRAMES, FPS = 8, 10.0
 
 
@@ -159,8 +162,10 @@ def test_raw_header_round_trip():
 
 
 def publish_to(rec: ZenohRecorder, port: int, images: list[np.ndarray], read):
-    """Start `rec`, publish `images` (10 fps stamps) to its KEY/cam0/image from a zenoh session of this process
-    connected to `port`, wait until all arrived, stop it and return `read(rec)`; closes both sessions.
+    """Start `rec`, publish `images` to it, stop it and return `read(rec)`; closes both sessions.
+
+    The images (10 fps stamps) go to its KEY/cam0/image from a zenoh session of this process
+    connected to `port`; it is stopped once all arrived.
     """
     import zenoh
 
@@ -182,8 +187,10 @@ def publish_to(rec: ZenohRecorder, port: int, images: list[np.ndarray], read):
 
 
 def test_full_buffer_drops_oldest_and_counts(rendered):
-    """In one process, a real zenoh publisher and recorder; the recorder does not drain while 10
-    frames arrive, so a 3-sample buffer keeps the newest 3 and counts 7 drops.
+    """In one process, a real zenoh publisher and recorder; a full buffer drops its oldest sample.
+
+    The recorder does not drain while 10 frames arrive, so a 3-sample buffer keeps the newest 3 and
+    counts 7 drops.
     """
     port = free_port()
     rec = ZenohRecorder("test/buf", zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]), buffer=3, settle_s=0.0)

@@ -180,8 +180,8 @@ def build_case(family: str, rng: random.Random, work: Path, quick: bool) -> tupl
         path = _copy(DATA / "bags" / "evo" / "nav2_turtlebot.mcap", work / "nav2.mcap")
         return str(path), _mutate_file(path, rng), {"topic": "/odom"}
     if family == "imagebag":
-        from datasets4d.sources.ros.rosbag import write_tabletop_bag
-        from datasets4d.sources.synthetic.tabletop import render_episode
+        from datasets4d.sources.synthetic.render import render_episode
+        from datasets4d.testing.bags import write_tabletop_bag
 
         frames = {"cam0": list(render_episode(3, num_frames=4, width=48, height=32, fps=10).frames)}
         enc = rng.choice(["rgb8", "jpeg", "png", "bgr8"])
@@ -233,9 +233,9 @@ def run_case(family: str, index: int, seed: int, base: str, tmp: Path, quick: bo
         except D4DError as e:
             out["outcome"], out["messages"] = "error", [str(e)]
         if traj:
-            from datasets4d.sources import mcap_source, rosbag
+            from datasets4d.sources.ros.trajectory import read_mcap_trajectory, read_trajectory
 
-            reader = mcap_source.read_trajectory if uri.endswith(".mcap") else rosbag.read_trajectory
+            reader = read_mcap_trajectory if uri.endswith(".mcap") else read_trajectory
             try:
                 out["trajectory_poses"] = len(reader(uri, **traj).times_ns)
             except D4DError as e:

@@ -12,15 +12,11 @@ import pytest
 
 import datasets4d as d4d
 from datasets4d.errors import SourceError
-from datasets4d.sources.images.source import (
-    ImagesSource,
-    associate,
-    detect_layout,
-    intrinsics_matrix,
-    load_calibration,
-    natural_key,
-    quat_pose,
-)
+from datasets4d.sources.images.calibration import intrinsics_matrix, load_calibration
+from datasets4d.sources.images.layouts import detect_layout, natural_key
+from datasets4d.sources.images.source import ImagesSource
+from datasets4d.sources.images.tum import associate
+from datasets4d.util.geometry import pose_from_quat
 
 SLAMBOOK = Path("rgbd/slambook2_rgbd_5frames")
 TUM_PAIR = Path("rgbd/tum_fr1_desk_pair")
@@ -63,7 +59,7 @@ def test_slambook_color_depth_pose(shared_data, tmp_path):
         assert np.array_equal(win["rgb"][i], bgr[..., ::-1])
         mm = read_pgm16(folder / "depth" / f"{i + 1}.pgm")
         assert np.abs(win["depth"][i] - mm / 1000.0).max() < 1e-6  # depth16 stores mm: exact for mm input
-        np.testing.assert_allclose(win["pose"][i], quat_pose(poses[i, :3], poses[i, 3:]))
+        np.testing.assert_allclose(win["pose"][i], pose_from_quat(poses[i, :3], poses[i, 3:]))
     np.testing.assert_allclose(win["intrinsics"][0], K_SLAMBOOK)
     np.testing.assert_allclose(win["timestamp"], np.arange(5) / 10)
     # the pose is camera-to-world: the rotation part is orthonormal and the translation is the camera centre
@@ -132,7 +128,9 @@ def test_tum_association(tum_folder, tmp_path):
         yaw = g - 100
         np.testing.assert_allclose(win["pose"][i][:3, 3], [yaw, 0.5, 1.0], atol=1e-4)
         np.testing.assert_allclose(
-            win["pose"][i][:3, :3], quat_pose([0, 0, 0], [0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])[:3, :3], atol=1e-5
+            win["pose"][i][:3, :3],
+            pose_from_quat([0, 0, 0], [0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])[:3, :3],
+            atol=1e-5,
         )
 
 

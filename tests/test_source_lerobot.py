@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import datasets4d as d4d
-from datasets4d.sources.lerobot import LeRobotSource
+from datasets4d.sources.lerobot.source import LeRobotSource
 
 NOVIDEO = Path("lerobot/so101_v30_novideo")
 BEDROOM = Path("video/sam2_bedroom/bedroom.mp4")
@@ -194,15 +194,17 @@ def test_reingest_is_noop(lerobot_roots, tmp_path):
 # ----- a v2.1 layout written here ----------------------------------------------------------
 
 
-def write_v21(root: Path, frames: dict, absent_episode: int | None = None) -> None:
-    """LeRobot v2.1 on disk: per-episode parquet and mp4 files, jsonl metadata (as lerobot 0.3 wrote it)."""
-    fps = 10
+V21_FPS = 10
+
+
+def v21_info() -> dict:
+    """meta/info.json of the v2.1 layout: two video cameras, state, action and the index columns."""
     features = {
         f"observation.images.{c}": {
             "dtype": "video",
             "shape": [h, w, 3],
             "names": ["height", "width", "channels"],
-            "info": {"video.codec": "h264", "video.fps": fps},
+            "info": {"video.codec": "h264", "video.fps": V21_FPS},
         }
         for c, (w, h) in SIZES.items()
     }
@@ -222,7 +224,7 @@ def write_v21(root: Path, frames: dict, absent_episode: int | None = None) -> No
             },
         }
     )
-    info = {
+    return {
         "codebase_version": "v2.1",
         "robot_type": "toy_arm",
         "total_episodes": len(LENGTHS),
@@ -231,14 +233,48 @@ def write_v21(root: Path, frames: dict, absent_episode: int | None = None) -> No
         "total_videos": 2 * len(LENGTHS),
         "total_chunks": 1,
         "chunks_size": 1000,
-        "fps": fps,
+        "fps": V21_FPS,
         "splits": {"train": f"0:{len(LENGTHS)}"},
         "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
         "features": features,
     }
+
+
+def write_v21_episode(root: Path, e: int, idx: list[int], frames: dict) -> None:
+    """Episode e (global frames idx): its parquet rows and one H.264 mp4 per camera."""
+    n = len(idx)
+    table = pa.table(
+        {
+            "observation.state": pa.array([state_of(i).tolist() for i in idx], pa.list_(pa.float32(), 3)),
+            "action": pa.array([action_of(i).tolist() for i in idx], pa.list_(pa.float32(), 2)),
+            "timestamp": pa.array([i / V21_FPS for i in range(n)], pa.float32()),
+            "frame_index": pa.array(range(n), pa.int64()),
+            "episode_index": pa.array([e] * n, pa.int64()),
+            "index": pa.array(idx, pa.int64()),
+            "task_index": pa.array([e % 2] * n, pa.int64()),
+        }
+    )
+    path = root / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+    for cam in SIZES:
+        vpath = root / "videos" / "chunk-000" / f"observation.images.{cam}" / f"episode_{e:06d}.mp4"
+        vpath.parent.mkdir(parents=True, exist_ok=True)
+        with av.open(str(vpath), "w") as c:
+            s = c.add_stream("libx264", rate=V21_FPS, options={"g": "2", "crf": "18"})
+            s.width, s.height, s.pix_fmt = SIZES[cam][0], SIZES[cam][1], "yuv420p"
+            for i in idx:
+                for p in s.encode(av.VideoFrame.from_ndarray(frames[cam][i], format="rgb24")):
+                    c.mux(p)
+            for p in s.encode():
+                c.mux(p)
+
+
+def write_v21(root: Path, frames: dict, absent_episode: int | None = None) -> None:
+    """LeRobot v2.1 on disk: per-episode parquet and mp4 files, jsonl metadata (as lerobot 0.3 wrote it)."""
     (root / "meta").mkdir(parents=True)
-    (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    (root / "meta" / "info.json").write_text(json.dumps(v21_info(), indent=2))
     (root / "meta" / "tasks.jsonl").write_text(
         "".join(json.dumps({"task_index": i, "task": f"task {i}"}) + "\n" for i in range(2))
     )
@@ -250,33 +286,8 @@ def write_v21(root: Path, frames: dict, absent_episode: int | None = None) -> No
     )
     g = 0
     for e, n in enumerate(LENGTHS):
-        idx = list(range(g, g + n))
         if e != absent_episode:
-            table = pa.table(
-                {
-                    "observation.state": pa.array([state_of(i).tolist() for i in idx], pa.list_(pa.float32(), 3)),
-                    "action": pa.array([action_of(i).tolist() for i in idx], pa.list_(pa.float32(), 2)),
-                    "timestamp": pa.array([i / fps for i in range(n)], pa.float32()),
-                    "frame_index": pa.array(range(n), pa.int64()),
-                    "episode_index": pa.array([e] * n, pa.int64()),
-                    "index": pa.array(idx, pa.int64()),
-                    "task_index": pa.array([e % 2] * n, pa.int64()),
-                }
-            )
-            path = root / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(table, path)
-            for cam in SIZES:
-                vpath = root / "videos" / "chunk-000" / f"observation.images.{cam}" / f"episode_{e:06d}.mp4"
-                vpath.parent.mkdir(parents=True, exist_ok=True)
-                with av.open(str(vpath), "w") as c:
-                    s = c.add_stream("libx264", rate=fps, options={"g": "2", "crf": "18"})
-                    s.width, s.height, s.pix_fmt = SIZES[cam][0], SIZES[cam][1], "yuv420p"
-                    for i in idx:
-                        for p in s.encode(av.VideoFrame.from_ndarray(frames[cam][i], format="rgb24")):
-                            c.mux(p)
-                    for p in s.encode():
-                        c.mux(p)
+            write_v21_episode(root, e, list(range(g, g + n)), frames)
         g += n
 
 

@@ -1,25 +1,26 @@
-"""mcap source: MCAP files written by the real mcap writers (mcap_ros2 for ROS 2 CDR, mcap.writer for
-Foxglove JSON, mcap_protobuf for Foxglove protobuf) hold rendered tabletop frames and must ingest
-frame-exact; the real nav2_turtlebot.mcap is read for its poses and tf, and agrees with rosbags.
+"""mcap source: MCAP files of rendered tabletop frames, written by the real mcap writers, ingest frame-exact.
+
+The writers are mcap_ros2 for ROS 2 CDR, mcap.writer for Foxglove JSON and mcap_protobuf for
+Foxglove protobuf; the real nav2_turtlebot.mcap is read for its poses and tf, and agrees with rosbags.
 """
 
 from __future__ import annotations
 
-import base64
 import json
 import shutil
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 import datasets4d as d4d
 from datasets4d.errors import SourceError
-from datasets4d.sources.ros.mcap import McapLog, read_trajectory
-from datasets4d.sources.ros.messages import MessageBuilder, matrix_to_quat
-from datasets4d.sources.ros.rosbag import TABLETOP_JOINTS, RosbagLog, trajectory_of_tf, trajectory_of_topic
-from datasets4d.sources.synthetic.tabletop import render_episode
+from datasets4d.sources.ros.bag import RosbagLog
+from datasets4d.sources.ros.mcap import McapLog
+from datasets4d.sources.ros.trajectory import read_mcap_trajectory, trajectory_of_tf, trajectory_of_topic
+from datasets4d.sources.synthetic.render import render_episode
+from datasets4d.testing.mcap import write_foxglove_json, write_ros2_mcap
+from datasets4d.util.geometry import matrix_to_quat
 
 EVO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bags" / "evo"
 NAV2 = EVO / "nav2_turtlebot.mcap"
@@ -54,46 +55,6 @@ def check_dataset(ds_path, frames, depth_tol=0.0005 + 1e-6, state=True):
     return ds
 
 
-def plain(msg):
-    """A rosbags message as the dicts, lists and bytes mcap_ros2's encoder takes (it refuses numpy arrays)."""
-    if isinstance(msg, np.ndarray):
-        return msg.tobytes() if msg.dtype == np.uint8 else msg.tolist()
-    if hasattr(msg, "__dataclass_fields__"):
-        return {k: plain(getattr(msg, k)) for k in msg.__dataclass_fields__ if k != "__msgtype__"}
-    if isinstance(msg, list):
-        return [plain(x) for x in msg]
-    return msg
-
-
-def write_ros2_mcap(path: Path, frames) -> None:
-    """ROS 2 CDR channels through mcap_ros2's writer (message definitions from rosbags' store)."""
-    from mcap_ros2.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    mb = MessageBuilder(ts)
-    with open(path, "wb") as f:
-        w = Writer(f)
-        schemas = {}
-
-        def put(topic, msg, t):
-            name = msg.__msgtype__
-            if name not in schemas:
-                schemas[name] = w.register_msgdef(
-                    name.replace("/msg/", "/"), ts.generate_msgdef(name, ros_version=2)[0]
-                )
-            w.write_message(topic, schemas[name], plain(msg), log_time=t + 1000, publish_time=t)
-
-        for i, fr in enumerate(frames):
-            t = T0 + i * PERIOD
-            put("/tf", mb.tf_message([mb.transform(fr.pose, t, "world", "cam0_optical_frame")]), t)
-            put("/cam0/image_raw", mb.image(fr.rgb, "rgb8", t, "cam0_optical_frame"), t)
-            put("/cam0/depth/image_raw", mb.image(fr.depth, "32FC1", t, "cam0_optical_frame"), t)
-            put("/cam0/camera_info", mb.camera_info(fr.intrinsics, 64, 48, t, "cam0_optical_frame"), t)
-            put("/joint_states", mb.joint_state(TABLETOP_JOINTS, fr.state, t + 2_000_000), t + 2_000_000)
-        w.finish()
-
-
 def test_ros2_cdr_mcap(tmp_path, frames):
     path = tmp_path / "ros2.mcap"
     write_ros2_mcap(path, frames)
@@ -102,98 +63,6 @@ def test_ros2_cdr_mcap(tmp_path, frames):
     ds = check_dataset(tmp_path / "ds", frames)
     meta = json.loads(ds.episodes()[0]["meta"])
     assert meta["storage"] == "mcap" and meta["state_topic"] == "/joint_states" and meta["sync"]["dropped_frames"] == 0
-
-
-def _stamp(t):
-    return {"sec": t // 10**9, "nsec": t % 10**9}
-
-
-def write_foxglove_json(path: Path, frames, compressed: bool = False) -> None:
-    """Foxglove schemas in JSON encoding through mcap's own writer (bytes fields base64, as Foxglove writes them)."""
-    from mcap.writer import Writer
-
-    names = ["foxglove.RawImage", "foxglove.CompressedImage", "foxglove.CameraCalibration", "foxglove.FrameTransform"]
-    with open(path, "wb") as f:
-        w = Writer(f)
-        w.start(profile="", library="datasets4d tests")
-        sch = {
-            n: w.register_schema(
-                name=n, encoding="jsonschema", data=json.dumps({"title": n, "type": "object"}).encode()
-            )
-            for n in names
-        }
-        ch = {
-            "/cam0/image": w.register_channel(
-                "/cam0/image", "json", sch["foxglove.CompressedImage" if compressed else "foxglove.RawImage"]
-            ),
-            "/cam0/depth": w.register_channel("/cam0/depth", "json", sch["foxglove.RawImage"]),
-            "/cam0/calibration": w.register_channel("/cam0/calibration", "json", sch["foxglove.CameraCalibration"]),
-            "/tf": w.register_channel("/tf", "json", sch["foxglove.FrameTransform"]),
-        }
-        for i, fr in enumerate(frames):
-            t = T0 + i * PERIOD
-
-            def put(topic, obj):
-                w.add_message(ch[topic], log_time=t + 1000, publish_time=t, data=json.dumps(obj).encode())
-
-            b64 = lambda b: base64.b64encode(b).decode()  # noqa: E731
-            if compressed:
-                ok, png = cv2.imencode(".png", cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
-                put(
-                    "/cam0/image",
-                    {"timestamp": _stamp(t), "frame_id": "cam0", "format": "png", "data": b64(png.tobytes())},
-                )
-            else:
-                put(
-                    "/cam0/image",
-                    {
-                        "timestamp": _stamp(t),
-                        "frame_id": "cam0",
-                        "width": 64,
-                        "height": 48,
-                        "encoding": "rgb8",
-                        "step": 64 * 3,
-                        "data": b64(fr.rgb.tobytes()),
-                    },
-                )
-            put(
-                "/cam0/depth",
-                {
-                    "timestamp": _stamp(t),
-                    "frame_id": "cam0",
-                    "width": 64,
-                    "height": 48,
-                    "encoding": "32FC1",
-                    "step": 64 * 4,
-                    "data": b64(fr.depth.astype("<f4").tobytes()),
-                },
-            )
-            put(
-                "/cam0/calibration",
-                {
-                    "timestamp": _stamp(t),
-                    "frame_id": "cam0",
-                    "width": 64,
-                    "height": 48,
-                    "distortion_model": "plumb_bob",
-                    "D": [0.0] * 5,
-                    "K": fr.intrinsics.ravel().tolist(),
-                    "R": np.eye(3).ravel().tolist(),
-                    "P": [0.0] * 12,
-                },
-            )
-            q = matrix_to_quat(fr.pose[:3, :3])
-            put(
-                "/tf",
-                {
-                    "timestamp": _stamp(t),
-                    "parent_frame_id": "world",
-                    "child_frame_id": "cam0",
-                    "translation": dict(zip("xyz", fr.pose[:3, 3].tolist())),
-                    "rotation": dict(zip("xyzw", q.tolist())),
-                },
-            )
-        w.finish()
 
 
 @pytest.mark.parametrize("compressed", [False, True])
@@ -265,7 +134,7 @@ def test_foxglove_protobuf(tmp_path, frames):
 def test_real_nav2_mcap_poses_and_tf():
     log = McapLog(str(NAV2))
     assert log.message_counts() == {"/odom": 2639, "/tf": 5422, "/tf_static": 1, "/amcl_pose": 135}
-    odom = read_trajectory(str(NAV2), topic="/odom")
+    odom = read_mcap_trajectory(str(NAV2), topic="/odom")
     assert (odom.parent, odom.child, len(odom.times_ns)) == ("odom", "base_link", 2639)
     assert np.all(np.diff(odom.times_ns) > 0)
     # the same file through rosbags' independent reader: identical
@@ -274,12 +143,12 @@ def test_real_nav2_mcap_poses_and_tf():
     # /odom and the tf edge odom <- base_link carry the same poses at the same stamps
     tf = trajectory_of_tf(McapLog(str(NAV2)), "odom", "base_link")
     assert np.array_equal(tf.times_ns, odom.times_ns) and np.abs(tf.poses - odom.poses).max() < 1e-12
-    cam = read_trajectory(str(NAV2), parent="map", child="oakd_rgb_camera_optical_frame")
+    cam = read_mcap_trajectory(str(NAV2), parent="map", child="oakd_rgb_camera_optical_frame")
     assert len(cam.times_ns) == 3522
-    amcl = read_trajectory(str(NAV2), topic="/amcl_pose")
+    amcl = read_mcap_trajectory(str(NAV2), topic="/amcl_pose")
     assert (amcl.parent, len(amcl.times_ns)) == ("map", 135)
     # amcl's estimate of map <- base_link stays within a few cm of the tf chain
-    base = read_trajectory(str(NAV2), parent="map", child="base_link")
+    base = read_mcap_trajectory(str(NAV2), parent="map", child="base_link")
     i = np.clip(np.searchsorted(base.times_ns, amcl.times_ns), 0, len(base.times_ns) - 1)
     assert np.median(np.linalg.norm(amcl.poses[:, :3, 3] - base.poses[i, :3, 3], axis=1)) < 0.1
 
@@ -287,7 +156,8 @@ def test_real_nav2_mcap_poses_and_tf():
 def test_real_nav2_mcap_has_no_images(tmp_path):
     res = ingest([NAV2], tmp_path / "ds")
     assert res.added == [] and res.failures == [
-        f"no image topic in {NAV2}; topics: /amcl_pose (geometry_msgs/msg/PoseWithCovarianceStamped), /odom (nav_msgs/msg/Odometry), "
+        f"no image topic in {NAV2}; topics: /amcl_pose (geometry_msgs/msg/PoseWithCovarianceStamped), "
+        "/odom (nav_msgs/msg/Odometry), "
         "/tf (tf2_msgs/msg/TFMessage), /tf_static (tf2_msgs/msg/TFMessage)"
     ]
 
@@ -303,7 +173,7 @@ def test_corrupt_mcap_chunk(tmp_path, frames):
     data[mid : mid + 64] = bytes(b ^ 0xFF for b in data[mid : mid + 64])
     bad.write_bytes(bytes(data))
     with pytest.raises(SourceError, match=r"nav2.mcap: damaged data after the start, in the chunk at byte 58: "):
-        read_trajectory(str(bad), topic="/odom")
+        read_mcap_trajectory(str(bad), topic="/odom")
     good, broken = tmp_path / "good.mcap", tmp_path / "broken.mcap"
     write_ros2_mcap(good, frames)
     write_ros2_mcap(broken, frames)

@@ -1,6 +1,7 @@
-"""rosbag source: bags written by the real rosbags writer (ROS 1, ROS 2 sqlite3 and mcap storage)
-hold rendered tabletop frames; the ingested dataset must match the renderer's ground truth.
-The real evo bags (no images) are read for their poses and tf; bad inputs are corrupted copies.
+"""rosbag source: bags of rendered tabletop frames ingest to the renderer's ground truth.
+
+The bags are written by the real rosbags writer (ROS 1, ROS 2 sqlite3 and mcap storage). The real
+evo bags (no images) are read for their poses and tf; bad inputs are corrupted copies.
 """
 
 from __future__ import annotations
@@ -15,16 +16,15 @@ import pytest
 
 import datasets4d as d4d
 from datasets4d.errors import D4DError, SourceError
-from datasets4d.sources.ros.messages import (
-    TfTree,
-    TransformRecord,
-    decode_compressed_depth,
-    decode_raw_image,
-    encode_compressed_depth,
-    synchronise,
-)
-from datasets4d.sources.ros.rosbag import RosbagLog, read_tf, read_trajectory, trajectory_of_tf, write_tabletop_bag
-from datasets4d.sources.synthetic.tabletop import render_episode
+from datasets4d.sources.ros.bag import RosbagLog
+from datasets4d.sources.ros.images import decode_compressed_depth, decode_raw_image
+from datasets4d.sources.ros.records import TransformRecord
+from datasets4d.sources.ros.sync import synchronise
+from datasets4d.sources.ros.tf import TfTree
+from datasets4d.sources.ros.trajectory import read_tf, read_trajectory, trajectory_of_tf
+from datasets4d.sources.synthetic.render import render_episode
+from datasets4d.testing.bags import write_tabletop_bag
+from datasets4d.testing.ros import encode_compressed_depth
 
 EVO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bags" / "evo"
 FPS = 10.0
@@ -293,7 +293,8 @@ def test_unsupported_encoding(tmp_path, rendered, which):
     res = ingest([path], tmp_path / "ds")
     topic, enc = ("/cam1/image_raw", "yuv422") if which == "colour" else ("/cam0/depth/image_raw", "64FC1")
     assert res.added == [] and res.failures == [
-        f"{path}: topic {topic} message 0 (log time +0.{'004' if which == 'colour' else '001'} s): pixel encoding {enc!r} is not supported "
+        f"{path}: topic {topic} message 0 (log time +0.{'004' if which == 'colour' else '001'} s): "
+        f"pixel encoding {enc!r} is not supported "
         "(supported: rgb8, bgr8, rgba8, bgra8, mono8, 8uc1, 8uc3, 16uc1, 32fc1)"
     ]
     with pytest.raises(SourceError, match=enc):
@@ -305,7 +306,8 @@ def test_camera_without_camera_info(tmp_path, rendered):
     write_tabletop_bag(path, "mcap", rendered, FPS, camera_info={"cam0"})
     res = ingest([path], tmp_path / "ds")
     assert res.added == [] and res.failures == [
-        f"{path}: camera topic /cam1/image_raw has no CameraInfo (none in /cam1 or with frame_id 'cam1_optical_frame'); "
+        f"{path}: camera topic /cam1/image_raw has no CameraInfo "
+        "(none in /cam1 or with frame_id 'cam1_optical_frame'); "
         "pass --intrinsics fx,fy,cx,cy to use it anyway"
     ]
     K = rendered["cam1"][0].intrinsics
@@ -317,8 +319,9 @@ def test_camera_without_camera_info(tmp_path, rendered):
 
 
 def test_image_that_fails_late_leaves_no_half_episode(tmp_path, rendered):
-    """A PNG damaged in message 4 decodes fine in the first pass (which decodes message 0 only):
-    the episode fails after frames were written, and none of its rows may stay.
+    """A PNG damaged in message 4 fails the episode after frames were written; none of its rows may stay.
+
+    It decodes fine in the first pass, which decodes message 0 only.
     """
     good, bad = bag_path(tmp_path, "sqlite3", "good"), bag_path(tmp_path, "sqlite3", "bad")
     for p, t0 in ((good, 1_700_000_000), (bad, 1_800_000_000)):

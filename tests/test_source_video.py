@@ -15,7 +15,9 @@ from conftest import run_d4d
 
 import datasets4d as d4d
 from datasets4d.errors import SourceError
-from datasets4d.sources.video.source import VideoSource, file_sha256, probe_video
+from datasets4d.sources.video.probe import probe_video
+from datasets4d.sources.video.source import VideoSource
+from datasets4d.util.hashing import file_sha256
 
 BEDROOM = Path("video/sam2_bedroom/bedroom.mp4")
 LOSSLESS = {"rgb": {"codec": "png", "level": 1}}

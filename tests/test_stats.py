@@ -10,8 +10,12 @@ import pytest
 from conftest import run_d4d
 
 from datasets4d import create_dataset, ingest, open_dataset
-from datasets4d.summaries.stats import QKEYS, QUANTILES, compute_stats, format_stats, lerobot_stats
-from datasets4d.summaries.summary import summaries_schema, summarize_annotation
+from datasets4d.analysis.lerobot_stats import lerobot_stats
+from datasets4d.analysis.merge import QKEYS, QUANTILES
+from datasets4d.analysis.stats import compute_stats
+from datasets4d.analysis.stats_text import format_stats
+from datasets4d.core.summaries_table import summaries_schema
+from datasets4d.summaries.annotation import summarize_annotation
 
 URI = "synthetic://tabletop?episodes=3&frames=20&seed=4&size=96x64&gt=flow,sceneflow,mask"
 

@@ -1,4 +1,4 @@
-"""Exactness tests of the synthetic tabletop renderer (datasets4d.sources.tabletop)."""
+"""Exactness tests of the synthetic tabletop renderer (datasets4d.sources.synthetic: scene, raycast, render)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,15 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets4d.sources.synthetic import tabletop as tt
+from datasets4d.sources.synthetic.raycast import cast_rays, scene_primitives
+from datasets4d.sources.synthetic.render import (
+    TabletopEpisode,
+    TabletopFrame,
+    ego_compensated_sceneflow,
+    render_episode,
+    sample_texture,
+)
+from datasets4d.sources.synthetic.scene import TABLE_CENTER, TABLE_HALF, TabletopScene, sample_scene
 
 W, H, N = 160, 120, 6
 
@@ -16,15 +24,15 @@ W, H, N = 160, 120, 6
 def find_seed_with_drift() -> int:
     """Smallest seed whose scene has an object that moves from the first frame on."""
     for seed in range(100):
-        if (tt.sample_scene(seed).drift[:, 0] > 0).any():
+        if (sample_scene(seed).drift[:, 0] > 0).any():
             return seed
     raise AssertionError("no scene with a drifting object")
 
 
 @pytest.fixture(scope="module")
-def episode() -> tuple[tt.TabletopEpisode, list[tt.TabletopFrame]]:
+def episode() -> tuple[TabletopEpisode, list[TabletopFrame]]:
     """One small episode (rendered once for the module) with a moving and a still object."""
-    ep = tt.render_episode(find_seed_with_drift(), num_frames=N, width=W, height=H)
+    ep = render_episode(find_seed_with_drift(), num_frames=N, width=W, height=H)
     return ep, list(ep.frames)
 
 
@@ -54,10 +62,10 @@ def bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     )
 
 
-def surface_ids(scene: tt.TabletopScene, frame: tt.TabletopFrame) -> np.ndarray:
+def surface_ids(scene: TabletopScene, frame: TabletopFrame) -> np.ndarray:
     """Per pixel: which face of which box is seen (object ids split further at box edges)."""
     u, v = pixel_grid(*frame.depth.shape)
-    hits = tt.cast_rays(tt.scene_primitives(scene, frame.timestamp), frame.intrinsics, frame.pose, u.ravel(), v.ravel())
+    hits = cast_rays(scene_primitives(scene, frame.timestamp), frame.intrinsics, frame.pose, u.ravel(), v.ravel())
     return (hits.prim * 6 + hits.face).astype(np.uint8).reshape(frame.depth.shape)
 
 
@@ -84,7 +92,7 @@ def same_id_at_target(
 
 def test_episode_api(episode):
     ep, frames = episode
-    assert isinstance(tt.render_episode(1, num_frames=2, width=32, height=24).frames, types.GeneratorType)
+    assert isinstance(render_episode(1, num_frames=2, width=32, height=24).frames, types.GeneratorType)
     assert ep.num_frames == N == len(frames) and (ep.width, ep.height) == (W, H)
     assert ep.task.startswith("push the ") and ep.scene.names[0] in ep.task and ep.scene.names[1] in ep.task
     n_obj = ep.scene.num_objects
@@ -111,9 +119,9 @@ def test_episode_api(episode):
 
 
 def test_determinism():
-    a = list(tt.render_episode(7, num_frames=3, width=64, height=48).frames)
-    b = list(tt.render_episode(7, num_frames=3, width=64, height=48).frames)
-    c = list(tt.render_episode(8, num_frames=3, width=64, height=48).frames)
+    a = list(render_episode(7, num_frames=3, width=64, height=48).frames)
+    b = list(render_episode(7, num_frames=3, width=64, height=48).frames)
+    c = list(render_episode(8, num_frames=3, width=64, height=48).frames)
     for fa, fb in zip(a, b):
         for name in (
             "rgb",
@@ -177,15 +185,15 @@ def test_flow_is_exact_on_the_analytic_texture(episode):
     for f0, f1 in zip(frames[:-1], frames[1:]):
         valid = np.isfinite(f0.flow).all(-1)
         u1, v1 = (u + f0.flow[..., 0])[valid], (v + f0.flow[..., 1])[valid]
-        hits0 = tt.cast_rays(tt.scene_primitives(ep.scene, f0.timestamp), f0.intrinsics, f0.pose, u[valid], v[valid])
-        hits1 = tt.cast_rays(
-            tt.scene_primitives(ep.scene, f1.timestamp),
+        hits0 = cast_rays(scene_primitives(ep.scene, f0.timestamp), f0.intrinsics, f0.pose, u[valid], v[valid])
+        hits1 = cast_rays(
+            scene_primitives(ep.scene, f1.timestamp),
             f1.intrinsics,
             f1.pose,
             u1.astype(np.float64),
             v1.astype(np.float64),
         )
-        c0, c1 = tt.sample_texture(ep.scene, hits0), tt.sample_texture(ep.scene, hits1)
+        c0, c1 = sample_texture(ep.scene, hits0), sample_texture(ep.scene, hits1)
         assert (hits0.prim == hits1.prim).mean() > 0.999  # float32 flow may cross an edge
         same = hits0.prim == hits1.prim
         assert np.abs(c0 - c1)[same].max() * 255 < 0.05  # float32 flow: ~1e-5 px off
@@ -206,7 +214,7 @@ def test_flow_moves_with_camera_on_static_surfaces(episode):
         assert np.abs(ego - f0.flow)[static].max() < 1e-3
         assert np.abs(f0.flow[static]).max() > 0.5, "the camera should move"
         # Object motion only: zero on static surfaces, non-zero on the gripper.
-        motion = tt.ego_compensated_sceneflow(f0, f1.pose)
+        motion = ego_compensated_sceneflow(f0, f1.pose)
         assert np.abs(motion[static]).max() < 1e-4
         gripper = (f0.object_id == f0.object_poses.shape[0]) & np.isfinite(f0.flow).all(-1)
         assert np.linalg.norm(motion[gripper], axis=-1).min() > 1e-4
@@ -292,7 +300,7 @@ def test_depth_lies_on_scene_surfaces(episode):
     for f in frames:
         world = (backproject(f.depth, f.intrinsics, u, v) @ f.pose[:3, :3].T + f.pose[:3, 3]).reshape(-1, 3)
         ids = f.object_id.ravel()
-        prims = tt.scene_primitives(ep.scene, f.timestamp)
+        prims = scene_primitives(ep.scene, f.timestamp)
         dist = np.full(len(ids), np.inf)
         for k, obj in enumerate(ep.scene.prim_object_id):
             sel = ids == obj
@@ -301,9 +309,7 @@ def test_depth_lies_on_scene_surfaces(episode):
             )
         assert dist.max() < 1e-5
         table_top = (ids == 0) & (np.abs(world[:, 0]) < 0.79) & (np.abs(world[:, 1]) < 0.59) & (world[:, 2] > -0.1)
-        assert (
-            table_top.mean() > 0.3 and np.abs(world[table_top, 2] - tt.TABLE_CENTER[2] - tt.TABLE_HALF[2]).max() < 1e-5
-        )
+        assert table_top.mean() > 0.3 and np.abs(world[table_top, 2] - TABLE_CENTER[2] - TABLE_HALF[2]).max() < 1e-5
         # Object poses in the frame match the analytic scene: object i rests on the table.
         for i in range(ep.scene.num_objects):
             assert f.object_poses[i, 2, 3] == pytest.approx(ep.scene.object_half[i, 2])
@@ -341,7 +347,7 @@ def test_dynamic_mask(episode):
 
 def test_push_moves_the_target_object():
     """Over a full episode the gripper pushes the task's object along the task's direction."""
-    ep = tt.render_episode(find_seed_with_drift(), num_frames=34, width=40, height=30)
+    ep = render_episode(find_seed_with_drift(), num_frames=34, width=40, height=30)
     frames = list(ep.frames)
     scene = ep.scene
     start, end = frames[0].object_poses[scene.pushed], frames[-1].object_poses[scene.pushed]

@@ -31,7 +31,7 @@ def test_train_then_resume(train_ds, tmp_path):
     assert again.returncode == 0, again.stderr
     res = json.loads(again.stdout)
     assert res["step"] == 5 and res["model"].endswith("model.pt")
-    steps = [json.loads(l)["step"] for l in (out / "metrics.jsonl").read_text().splitlines()]
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert steps == [1, 2, 3, 4, 5]
 
 

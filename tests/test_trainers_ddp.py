@@ -19,8 +19,8 @@ from trainers.loop import train
 
 data, out, report = sys.argv[1], sys.argv[2], sys.argv[3]
 seen = []
-cfg = tiny_config("world-model", steps=6, ckpt_every=3, model__blocks=2,
-                  model__phases=[{"name": "branches", "steps": 3, "train": "branches"}, {"name": "full", "steps": None, "train": "all"}])
+phases = [{"name": "branches", "steps": 3, "train": "branches"}, {"name": "full", "steps": None, "train": "all"}]
+cfg = tiny_config("world-model", steps=6, ckpt_every=3, model__blocks=2, model__phases=phases)
 res = train(cfg, data, out, progress=False, on_step=lambda step, info: seen.append(info["batch"]["position"].tolist()))
 params = b"".join(p.detach().numpy().tobytes() for p in res.model.parameters())
 rank = int(os.environ["RANK"])
@@ -32,7 +32,7 @@ torch.distributed.destroy_process_group()
 
 
 def _ingested(tmp_path_factory) -> str:
-    from datasets4d.engine import ingest
+    from datasets4d.engine.ingest import ingest
 
     path = tmp_path_factory.getbasetemp() / "trainers-train"
     if not (path / "dataset.json").exists():

@@ -50,7 +50,10 @@ def test_world_model_resume_is_bit_identical(train_ds, tmp_path):
         {"name": "joint_attention", "steps": 10, "train": "joint"},
         {"name": "full", "steps": None, "train": "all"},
     ]
-    cfg = lambda steps: tiny_config("world-model", steps=steps, ckpt_every=7, model__blocks=2, model__phases=phases)
+
+    def cfg(steps):
+        return tiny_config("world-model", steps=steps, ckpt_every=7, model__blocks=2, model__phases=phases)
+
     straight = train(cfg(40), train_ds, tmp_path / "straight", progress=False)
     first = train(cfg(20), train_ds, tmp_path / "split", progress=False)
     second = train(cfg(40), train_ds, tmp_path / "split", resume=True, progress=False)
@@ -65,7 +68,9 @@ def test_world_model_resume_is_bit_identical(train_ds, tmp_path):
 
 @pytest.mark.filterwarnings("ignore:lance is not fork-safe")  # the loaders reopen the dataset in each worker
 def test_policy_resume_is_bit_identical_with_loader_workers(train_ds, tmp_path):
-    cfg = lambda steps, workers: tiny_config("policy", steps=steps, ckpt_every=5, data__num_workers=workers)
+    def cfg(steps, workers):
+        return tiny_config("policy", steps=steps, ckpt_every=5, data__num_workers=workers)
+
     straight = train(cfg(24, 0), train_ds, tmp_path / "straight", progress=False)
     first = train(cfg(12, 0), train_ds, tmp_path / "split", progress=False)
     second = train(

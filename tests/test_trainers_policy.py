@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from trainers.config import PolicyConfig, tiny_config
+from trainers.config import tiny_config
 from trainers.evaluate import evaluate_policy
 from trainers.loop import load_policy, load_world_model, train
+from trainers.schema import PolicyConfig
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

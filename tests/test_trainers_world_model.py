@@ -1,5 +1,7 @@
-"""World-model trainer: loss falls on real synthetic datasets through the real loaders, the model's parts
-behave as specified (3D RoPE, joint attention, branch dropout, phases), geometry distillation.
+"""World-model trainer: loss falls on real synthetic datasets through the real loaders.
+
+The model's parts behave as specified (3D RoPE, joint attention, branch dropout, phases), and
+geometry distillation trains its head.
 """
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ import torch
 
 from trainers.blocks import JointAttention, RoPE3D, apply_rope
 from trainers.checkpoint import load_checkpoint
-from trainers.config import PhaseConfig, tiny_config
+from trainers.config import tiny_config
 from trainers.data import flow_slots
 from trainers.loop import load_world_model, train
+from trainers.schema import PhaseConfig
 from trainers.text import HashedTextEmbedding, caption_ids
 from trainers.world_model import TriBranchWorldModel
 
@@ -70,7 +73,7 @@ def test_geometry_distillation_trains_and_head_is_dropped(train_ds, tmp_path):
         model__phases=[{"name": "full", "steps": None, "train": "all"}],
     )
     assert cfg.modalities() == ["rgb", "depth", "flow", "pose", "caption"]
-    res = train(cfg, train_ds, tmp_path / "gem", progress=False)
+    train(cfg, train_ds, tmp_path / "gem", progress=False)
     records = [json.loads(line) for line in (tmp_path / "gem" / "metrics.jsonl").read_text().splitlines()]
     geo = [r["geometry/depth"] for r in records]
     assert np.mean(geo[-10:]) < 0.7 * np.mean(geo[:10]), "the geometry head does not learn"
@@ -95,7 +98,10 @@ def test_rope_is_relative_in_t_h_w():
     q = torch.randn(12).expand(1, 1, 60, 12)
     k = torch.randn(12).expand(1, 1, 60, 12)
     scores = (apply_rope(q, (cos, sin)) @ apply_rope(k, (cos, sin)).transpose(-1, -2))[0, 0]
-    idx = lambda t, h, w: (t * 4 + h) * 5 + w  # frame-major token order
+
+    def idx(t, h, w):
+        return (t * 4 + h) * 5 + w  # frame-major token order
+
     # equal (t, h, w) offsets give equal scores wherever they start; a different offset does not
     assert torch.allclose(scores[idx(0, 0, 0), idx(1, 2, 3)], scores[idx(1, 1, 1), idx(2, 3, 4)], atol=1e-5)
     assert torch.allclose(scores[idx(0, 1, 0), idx(0, 1, 0)], scores[idx(2, 3, 4), idx(2, 3, 4)], atol=1e-5)

@@ -38,6 +38,7 @@ class TimestepEmbedder(nn.Module):
         self.dim = dim
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """Embeddings [B, D] of flow-matching times s [B]."""
         return self.mlp(timestep_embedding(s, self.dim))
 
 
@@ -50,6 +51,7 @@ class PatchEmbed(nn.Module):
         self.patch = patch
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Patch tokens of the frames."""
         B, T = x.shape[:2]
         y = self.proj(x.flatten(0, 1))  # [B*T, D, h, w]
         return y.flatten(2).transpose(1, 2).reshape(B, -1, y.shape[1])
@@ -117,6 +119,7 @@ class Attention(nn.Module):
         self.out = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """Self-attention over the tokens, with 3D RoPE on queries and keys."""
         B, L, D = x.shape
         q, k, v = self.qkv(x).reshape(B, L, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(apply_rope(q, rope), apply_rope(k, rope), v)
@@ -124,6 +127,8 @@ class Attention(nn.Module):
 
 
 class Mlp(nn.Sequential):
+    """Two-layer GELU MLP with `ratio` times wider hidden units."""
+
     def __init__(self, dim: int, ratio: float) -> None:
         hidden = int(dim * ratio)
         super().__init__(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
@@ -143,6 +148,7 @@ class BranchBlock(nn.Module):
         nn.init.zeros_(self.ada.bias)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, rope) -> torch.Tensor:
+        """One adaLN-modulated attention + MLP block on a branch's tokens."""
         sh1, sc1, g1, sh2, sc2, g2 = self.ada(F.silu(cond)).chunk(6, dim=-1)
         x = x + g1[:, None] * self.attn(modulate(self.norm1(x), sh1, sc1), rope)
         return x + g2[:, None] * self.mlp(modulate(self.norm2(x), sh2, sc2))
@@ -176,6 +182,7 @@ class JointAttention(nn.Module):
     def forward(
         self, hs: dict[str, torch.Tensor], cond: torch.Tensor, rope, keep: dict[str, torch.Tensor]
     ) -> dict[str, torch.Tensor]:
+        """Each branch's tokens after attending to the other branches' keys and values (dropped branches masked out)."""
         mods = {b: self.ada[b](F.silu(cond)).chunk(3, dim=-1) for b in self.branches}
         normed = {b: modulate(self.norm(hs[b]), mods[b][0], mods[b][1]) for b in self.branches}
         keys, values = {}, {}
@@ -212,5 +219,6 @@ class FinalLayer(nn.Module):
             nn.init.zeros_(lin.bias)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Pixel patches [B, L, p*p*C] of the tokens."""
         shift, scale = self.ada(F.silu(cond)).chunk(2, dim=-1)
         return self.proj(modulate(self.norm(x), shift, scale))

@@ -20,6 +20,8 @@ from trainers.errors import CheckpointError
 FORMAT = "datasets4d-trainer-checkpoint"
 VERSION = 1
 CHUNK = 1 << 20
+CHECKPOINT = "checkpoints/last.pt"  # in a run folder: the training state a run resumes from
+MODEL = "model.pt"  # in a run folder: the inference model (config and weights)
 
 
 def _write_all(f, data: bytes) -> None:

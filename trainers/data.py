@@ -10,12 +10,12 @@ same thing for every branch, and a policy's "flow into the current frame" is the
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Iterator
 
 import torch
 
-from trainers.config import TrainConfig
 from trainers.errors import MissingModality, TrainerError
+from trainers.schema import TrainConfig
 
 CHANNELS = {"rgb": 3, "depth": 1, "flow": 2}
 # the loaders' key names (loaders/README): one place to adapt if they change
@@ -95,6 +95,7 @@ def depth_to_model(depth: torch.Tensor, depth_max: float) -> torch.Tensor:
 
 
 def depth_from_model(x: torch.Tensor, depth_max: float) -> torch.Tensor:
+    """Model space -> metres over [0, depth_max]."""
     return ((x.clamp(-1, 1) + 1.0) / 2.0) * depth_max
 
 
@@ -158,3 +159,63 @@ def prepare_policy(batch: dict[str, Any], cfg: TrainConfig, device: torch.device
     if p.use_state:  # type: ignore[union-attr]
         out["state"] = torch.nan_to_num(batch["state"][:, -1].to(device).float())
     return out
+
+
+def prepare(batch: dict[str, Any], cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
+    """Loader batch -> the inputs of the config's model (world model or policy)."""
+    return prepare_world_model(batch, cfg, device) if cfg.kind == "world-model" else prepare_policy(batch, cfg, device)
+
+
+# ----- reading the loader -------------------------------------------------------------------------------
+
+_TOO_SMALL = (
+    "the loader yields no batch: the dataset holds fewer clips than one global batch "
+    "(lower data.batch_size or data.clip_len)"
+)
+
+
+def batch_dims(prep: dict[str, Any]) -> dict[str, int]:
+    """Action / state sizes of a prepared policy batch (world models need none)."""
+    dims = {}
+    if "actions" in prep:
+        dims["action"] = int(prep["actions"].shape[-1])
+    if "state" in prep:
+        dims["state"] = int(prep["state"].shape[-1])
+    return dims
+
+
+def policy_statistics(
+    loader, cfg: TrainConfig, device: torch.device
+) -> tuple[dict[str, int], torch.Tensor, torch.Tensor | None]:
+    """Action/state sizes and samples from the first `norm_batches` batches; the loader is rewound after.
+
+    Under DDP each rank reads its share; DDP's initial broadcast makes rank 0's statistics everyone's.
+    """
+    p = cfg.model
+    start = loader.state_dict()
+    actions, states, dims = [], [], {}
+    for i, batch in enumerate(loader):
+        prep = prepare_policy(batch, cfg, device)
+        dims = batch_dims(prep)
+        actions.append(prep["actions"][~prep["is_pad"]])
+        if "state" in prep:
+            states.append(prep["state"])
+        if i + 1 >= p.norm_batches:  # type: ignore[union-attr]
+            break
+    loader.load_state_dict(start)
+    if not actions:
+        raise TrainerError(_TOO_SMALL)
+    return dims, torch.cat(actions), torch.cat(states) if states else None
+
+
+def endless(loader) -> Iterator[dict[str, Any]]:
+    """Batches across epochs; an error if two passes in a row yield nothing (the data is too small)."""
+    empty = 0
+    while True:
+        n = 0
+        for batch in loader:
+            n += 1
+            yield batch
+        empty = empty + 1 if n == 0 else 0
+        if empty >= 2:
+            raise TrainerError(_TOO_SMALL)

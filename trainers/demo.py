@@ -14,8 +14,9 @@ def run_trainers_demo(dataset: str, out: str | Path, steps: int = 20, label: str
     """
     import torch
 
+    from trainers.checkpoint import CHECKPOINT
     from trainers.config import tiny_config
-    from trainers.loop import CHECKPOINT, train
+    from trainers.loop import train
 
     out = Path(out)
     summary: dict[str, Any] = {}

@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from trainers.config import TrainConfig
 from trainers.data import depth_from_model, make_loader, prepare_policy, prepare_world_model, rgb_from_model
+from trainers.schema import TrainConfig
 
 
 def psnr_sum(pred: torch.Tensor, true: torch.Tensor) -> tuple[float, int]:
@@ -134,8 +134,10 @@ def evaluate_policy(
     device: torch.device | str = "cpu",
     samples: int = 8,
 ) -> dict[str, float]:
-    """Held-out action MSE (dataset units) of one sampled chunk (what a robot executes), of the mean of
-    `samples` chunks (close to the conditional mean: comparable with the mean-action baseline, since a
+    """Held-out action MSE (dataset units) of sampled chunks and of the mean action.
+
+    Reported: the MSE of one sampled chunk (what a robot executes), of the mean of `samples`
+    chunks (close to the conditional mean: comparable with the mean-action baseline, since a
     single sample's error also holds the spread of the action distribution), and of the mean action.
     """
     device = torch.device(device)

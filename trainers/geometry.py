@@ -45,6 +45,7 @@ class GeometryHead(nn.Module):
             )
 
     def forward(self, tokens: torch.Tensor, T: int, h: int, w: int) -> dict[str, torch.Tensor]:
+        """The geometry predictions (dense depth/flow maps, per-frame pose) of RGB-branch tokens."""
         out: dict[str, torch.Tensor] = {}
         if self.dense_channels:
             maps = unpatchify(self.dense(tokens), T, h, w, self.patch, self.dense_channels)

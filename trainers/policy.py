@@ -1,4 +1,4 @@
-"""Flow-matching action head: action chunks (default K = 10) from observation features, Euler sampling (default 4 steps).
+"""Flow-matching action head: action chunks (default K = 10) from observation features, by Euler sampling.
 
 Observations are the current frame's modalities (RGB, depth, the flow into the frame) and
 optionally the robot state. Features come either from a small CNN (the baseline) or from a
@@ -6,7 +6,7 @@ frozen world model: the current frame as its clean condition frame (with no flow
 its training: the motion is what its features predict), the future frames as noisy copies
 of it at flow-matching time `feature_timestep`, and the tokens after block `feature_block`
 (as policies on video-diffusion features do). The head learns the velocity
-v = a - a0 of normalised action chunks; `predict` integrates it from noise in a few steps.
+v = a - a0 of normalised action chunks; `predict` integrates it from noise in a few (default 4) steps.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import torch
 from torch import nn
 
 from trainers.blocks import TimestepEmbedder
-from trainers.config import DataConfig, PolicyConfig
 from trainers.data import CHANNELS
+from trainers.schema import DataConfig, PolicyConfig
 from trainers.world_model import TriBranchWorldModel
 
 
@@ -42,9 +42,11 @@ class Standardizer(nn.Module):
         self.fitted.fill_(True)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Standardise values."""
         return (x - self.mean) / self.std
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Undo encode."""
         return z * self.std + self.mean
 
 
@@ -55,6 +57,7 @@ class SpatialSoftmax(nn.Module):
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Keypoints and means [B, 3C] of feature maps."""
         B, C, H, W = x.shape
         ys = torch.linspace(-1, 1, H, device=x.device)
         xs = torch.linspace(-1, 1, W, device=x.device)
@@ -93,6 +96,7 @@ class CNNEncoder(nn.Module):
         self.proj = nn.Sequential(nn.Linear(n, out_dim), nn.SiLU())
 
     def forward(self, obs: dict[str, torch.Tensor], captions: list[str], gen: torch.Generator | None) -> torch.Tensor:
+        """Feature vector [B, out_dim] of the current frame's observations."""
         return self.proj(self.pool(self.conv(torch.cat([obs[i] for i in self.inputs], dim=1))))
 
 
@@ -118,11 +122,13 @@ class WorldModelEncoder(nn.Module):
         self.proj = nn.Sequential(nn.Flatten(), nn.Linear(tokens * 8, out_dim), nn.SiLU())
 
     def train(self, mode: bool = True) -> "WorldModelEncoder":
+        """Train mode for the projection; the frozen world model stays in eval mode."""
         super().train(mode)
         self.wm.eval()  # frozen: never in training mode (no branch dropout)
         return self
 
     def forward(self, obs: dict[str, torch.Tensor], captions: list[str], gen: torch.Generator | None) -> torch.Tensor:
+        """Feature vector [B, out_dim] from the world model's tokens at the chosen block and time."""
         first = obs["rgb"]
         B, _, H, W = first.shape
         s = self.timestep
@@ -163,6 +169,7 @@ class FlowMatchingActionHead(nn.Module):
         nn.init.zeros_(self.out[1].bias)
 
     def forward(self, a: torch.Tensor, s: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The velocity of noisy chunks `a` at times `s`, conditioned on the features."""
         c = nn.functional.silu(self.time(s) + self.cond(cond))
         h = self.inp(a.flatten(1))
         for blk, film in zip(self.blocks, self.film):
@@ -210,6 +217,7 @@ class Policy(nn.Module):
             self.state_norm.fit(torch.nan_to_num(states))
 
     def features(self, prep: dict[str, Any], gen: torch.Generator | None) -> torch.Tensor:
+        """The conditioning features: the encoder's, with the projected state when the policy uses it."""
         f = self.encoder(prep["obs"], prep["caption"], gen)
         if self.cfg.use_state:
             f = torch.cat([f, self.state_proj(self.state_norm.encode(prep["state"]))], dim=-1)

@@ -41,6 +41,7 @@ class HashedTextEmbedding(nn.Module):
         self.proj = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim))
 
     def forward(self, captions: list[str]) -> torch.Tensor:
+        """Embeddings [B, D] of the captions."""
         device = self.bag.weight.device
         ids = [caption_ids(c or "", self.buckets) for c in captions]
         flat = torch.tensor([i for row in ids for i in row], dtype=torch.long, device=device)

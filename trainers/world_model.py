@@ -20,9 +20,9 @@ import torch
 from torch import nn
 
 from trainers.blocks import BranchBlock, FinalLayer, JointAttention, PatchEmbed, RoPE3D, TimestepEmbedder, unpatchify
-from trainers.config import PhaseConfig, WorldModelConfig
 from trainers.data import CHANNELS
 from trainers.geometry import GeometryHead
+from trainers.schema import PhaseConfig, WorldModelConfig
 from trainers.text import HashedTextEmbedding
 
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from annotators.base import import_transformers, prepare_transformers
+from annotators.base import import_transformers
+from datasets4d.util.compat import register_torchvision_ops
 
 #: Depth Anything V2 Small (ViT-S/14 backbone, DPT head) and a tiny variant for tests.
 DEPTH_ANYTHING_SIZES = {
@@ -86,27 +87,14 @@ def qwen3_vl(path: str | Path, corpus: list[str] | None = None, seed: int = 0) -
     """
     import_transformers()
     import torch
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import (
-        PreTrainedTokenizerFast,
         Qwen2VLImageProcessor,
-        Qwen3VLConfig,
         Qwen3VLForConditionalGeneration,
         Qwen3VLProcessor,
         Qwen3VLVideoProcessor,
     )
 
-    tok = Tokenizer(models.BPE())
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(
-        vocab_size=400, special_tokens=SPECIAL_TOKENS, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()
-    )
-    tok.train_from_iterator(corpus or ["a gripper pushes the red cube towards the blue box", "user assistant"], trainer)
-    tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>", chat_template=CHAT_TEMPLATE
-    )
-    ids = {s: tokenizer.convert_tokens_to_ids(s) for s in SPECIAL_TOKENS}
+    tokenizer = _bpe_tokenizer(corpus or ["a gripper pushes the red cube towards the blue box", "user assistant"])
     processor = Qwen3VLProcessor(
         image_processor=Qwen2VLImageProcessor(
             patch_size=16, merge_size=2, temporal_patch_size=2, min_pixels=32 * 32, max_pixels=128 * 128
@@ -115,7 +103,35 @@ def qwen3_vl(path: str | Path, corpus: list[str] | None = None, seed: int = 0) -
         tokenizer=tokenizer,
         chat_template=CHAT_TEMPLATE,
     )
-    cfg = Qwen3VLConfig(
+    torch.manual_seed(seed)
+    Qwen3VLForConditionalGeneration(_qwen3_vl_config(tokenizer)).save_pretrained(str(path))
+    processor.save_pretrained(str(path))
+    return str(path)
+
+
+def _bpe_tokenizer(corpus: list[str]):
+    """A byte-level BPE tokenizer (400 tokens and the Qwen special tokens) trained on `corpus`."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tok = Tokenizer(models.BPE())
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(
+        vocab_size=400, special_tokens=SPECIAL_TOKENS, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()
+    )
+    tok.train_from_iterator(corpus, trainer)
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>", chat_template=CHAT_TEMPLATE
+    )
+
+
+def _qwen3_vl_config(tokenizer):
+    """The tiny Qwen3-VL architecture (2 text layers, 2 vision blocks) for this tokenizer's vocabulary."""
+    from transformers import Qwen3VLConfig
+
+    ids = {s: tokenizer.convert_tokens_to_ids(s) for s in SPECIAL_TOKENS}
+    return Qwen3VLConfig(
         text_config=dict(
             vocab_size=tokenizer.vocab_size + 8,
             hidden_size=64,
@@ -143,15 +159,11 @@ def qwen3_vl(path: str | Path, corpus: list[str] | None = None, seed: int = 0) -
         vision_start_token_id=ids["<|vision_start|>"],
         vision_end_token_id=ids["<|vision_end|>"],
     )
-    torch.manual_seed(seed)
-    Qwen3VLForConditionalGeneration(cfg).save_pretrained(str(path))
-    processor.save_pretrained(str(path))
-    return str(path)
 
 
 def raft(path: str | Path, arch: str = "raft_small", seed: int = 0) -> str:
     """A random torchvision RAFT state dict saved at `path` (.pth), the format flow.torch loads."""
-    prepare_transformers()  # the torchvision operator shim
+    register_torchvision_ops()  # the torchvision operator shim
     import torch
     from torchvision.models import optical_flow
 

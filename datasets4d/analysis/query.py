@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from datasets4d.analysis.merge import diagonal, episode_motion
+from datasets4d.analysis.stats import load_episodes
 from datasets4d.core.dataset import META_COLUMNS, Dataset
 from datasets4d.errors import D4DError
-from datasets4d.summaries.stats import diagonal, episode_motion, load_episodes
-from datasets4d.summaries.summary import annotation_kind
+from datasets4d.summaries.annotation import annotation_kind
 
 
 class QueryError(D4DError):

@@ -5,7 +5,8 @@ Entities (timelines ``frame`` and ``time``):
 * ``world/<cam>``: camera-to-world Transform3D; ``world/<cam>/image``: Pinhole (frustum)
   with ``rgb`` (Image) and ``depth`` (DepthImage, metres) beneath it;
 * ``world/<cam>/sceneflow/points`` and ``.../motion``: scene flow as a point cloud
-  (camera-t frame, RGB-coloured) with motion arrows (Arrows3D); taken from a sceneflow annotation, else derived from depth + flow;
+  (camera-t frame, RGB-coloured) with motion arrows (Arrows3D); taken from a sceneflow
+  annotation, else derived from depth + flow;
 * ``flow/<cam>``: colour-coded optical flow; ``world/trajectory/<cam>``: the camera path;
 * ``state`` and ``action``: Scalars; ``captions``: TextLog whenever the caption changes;
   ``task``: TextDocument.
@@ -20,8 +21,9 @@ import numpy as np
 
 from datasets4d.core.dataset import Dataset
 from datasets4d.errors import D4DError
-from datasets4d.summaries.summary import annotation_kind, caption_text
+from datasets4d.summaries.annotation import annotation_kind, caption_text
 from datasets4d.util.colorize import flow_to_rgb
+from datasets4d.util.geometry import pixel_grid, unproject
 
 CHUNK = 16
 
@@ -33,19 +35,13 @@ def derive_sceneflow(depth_t: np.ndarray, depth_t1: np.ndarray, flow: np.ndarray
     accuracy); invalid where the flow or either depth is invalid.
     """
     h, w = depth_t.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    kinv = np.linalg.inv(np.asarray(k, np.float64))
+    u, v = pixel_grid(h, w)
     u1, v1 = u + flow[..., 0], v + flow[..., 1]
     inside = np.isfinite(u1) & np.isfinite(v1) & (u1 >= -0.5) & (u1 < w - 0.5) & (v1 >= -0.5) & (v1 < h - 0.5)
     ui = np.clip(np.nan_to_num(np.round(u1)), 0, w - 1).astype(int)
     vi = np.clip(np.nan_to_num(np.round(v1)), 0, h - 1).astype(int)
     d1 = depth_t1[vi, ui]
-
-    def unproject(d, uu, vv):
-        rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ kinv.T
-        return rays * d[..., None]
-
-    f = unproject(d1, u1, v1) - unproject(depth_t, u, v)
+    f = unproject(d1, k, u1, v1) - unproject(depth_t, k, u, v)
     valid = inside & (depth_t > 0) & (d1 > 0)
     f[~valid] = np.nan
     return f.astype(np.float32)
@@ -100,89 +96,112 @@ def write_recording(
 def _log_camera(
     rec, ds: Dataset, episode: int, cam: str, n: int, has_depth: bool, max_points: int, bar, first: bool
 ) -> set[str]:
-    import rerun as rr
-
-    flow_ann = _annotation(ds, episode, cam, "flow")
-    sf_ann = _annotation(ds, episode, cam, "sceneflow")
-    depth_ann = None if has_depth else _annotation(ds, episode, cam, "depth")
-    cap_ann = _annotation(ds, episode, cam, "caption")
-    base = f"world/{cam}"
-    logged: set[str] = set()
-    last_caption = None
-    path: list[np.ndarray] = []
+    """Log one camera's frames (and the state/action of the `first` camera); returns the entity paths logged."""
+    columns = _extra_columns(ds, episode, cam, has_depth)
+    log = _CameraLog(rec, cam, max_points, first)
     for start in range(0, n, CHUNK):
         length = min(CHUNK, n - start)
-        # one extra frame of depth for deriving scene flow at the chunk's last frame
-        ext = min(length + 1, n - start)
-        cols = ["rgb", "intrinsics", "pose", "state", "action", "timestamp"]
-        win = ds.read_window(episode, cam, start, length, cols)
-        depth = None
-        if has_depth:
-            depth = ds.read_window(episode, cam, start, ext, ["depth"])["depth"]
-        elif depth_ann:
-            key = f"{depth_ann[0]}/{depth_ann[1]}"
-            depth = ds.read_window(episode, cam, start, ext, [key])[key]
-        flow = sceneflow = None
-        if flow_ann:
-            key = f"{flow_ann[0]}/{flow_ann[1]}"
-            flow = ds.read_window(episode, cam, start, length, [key])[key]
-        if sf_ann:
-            key = f"{sf_ann[0]}/{sf_ann[1]}"
-            sceneflow = ds.read_window(episode, cam, start, length, [key])[key]
-        captions = None
-        if cap_ann:
-            try:
-                key = f"{cap_ann[0]}/{cap_ann[1]}"
-                captions = ds.read_window(episode, cam, start, length, [key])[key]
-            except D4DError:
-                captions = None
+        chunk = _read_chunk(ds, episode, cam, start, length, n, columns)
         for i in range(length):
-            t = start + i
-            rec.set_time("frame", sequence=t)
-            rec.set_time("time", duration=float(win["timestamp"][i]))
-            rgb = win["rgb"][i]
-            h, w = rgb.shape[:2]
-            pose, k = win["pose"][i], win["intrinsics"][i]
-            if np.all(np.isfinite(pose)):
-                rec.log(base, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
-                path.append(pose[:3, 3].copy())
-                rec.log(f"world/trajectory/{cam}", rr.LineStrips3D([np.array(path)]))
-                logged |= {base, f"world/trajectory/{cam}"}
-            if np.all(np.isfinite(k)):
-                rec.log(
-                    f"{base}/image",
-                    rr.Pinhole(image_from_camera=k, width=w, height=h, camera_xyz=rr.ViewCoordinates.RDF),
-                )
-                logged.add(f"{base}/image")
-            rec.log(f"{base}/image/rgb", rr.Image(rgb))
-            logged.add(f"{base}/image/rgb")
-            if depth is not None:
-                rec.log(f"{base}/image/depth", rr.DepthImage(depth[i], meter=1.0))
-                logged.add(f"{base}/image/depth")
-            if flow is not None:
-                rec.log(f"flow/{cam}", rr.Image(flow_to_rgb(flow[i])))
-                logged.add(f"flow/{cam}")
-            sf = sceneflow[i] if sceneflow is not None else None
-            if sf is None and flow is not None and depth is not None and i + 1 < len(depth) and np.all(np.isfinite(k)):
-                sf = derive_sceneflow(depth[i], depth[i + 1], flow[i], k)
-            if sf is not None and depth is not None and np.all(np.isfinite(k)):
-                _log_sceneflow(rec, f"{base}/sceneflow", depth[i], sf, k, rgb, max_points)
-                logged |= {f"{base}/sceneflow/points", f"{base}/sceneflow/motion"}
-            if first:
-                for key in ("state", "action"):
-                    v = win[key][i]
-                    if v.size and np.all(np.isfinite(v)):
-                        rec.log(key, rr.Scalars(v.astype(np.float64)))
-                        logged.add(key)
-            if captions is not None:
-                text = caption_text(captions[i])
-                if text and text != last_caption:
-                    rec.log("captions", rr.TextLog(text))
-                    logged.add("captions")
-                    last_caption = text
+            log.frame(start + i, i, chunk)
             if bar is not None:
                 bar.update(1)
-    return logged
+    return log.logged
+
+
+def _extra_columns(ds: Dataset, episode: int, cam: str, has_depth: bool) -> dict[str, str | None]:
+    """The read_window column of depth, flow, scene flow and captions for a camera (None where it has none)."""
+
+    def column(kind: str) -> str | None:
+        ann = _annotation(ds, episode, cam, kind)
+        return f"{ann[0]}/{ann[1]}" if ann else None
+
+    return {
+        "depth": "depth" if has_depth else column("depth"),
+        "flow": column("flow"),
+        "sceneflow": column("sceneflow"),
+        "captions": column("caption"),
+    }
+
+
+def _read_chunk(
+    ds: Dataset, episode: int, cam: str, start: int, length: int, n: int, columns: dict[str, str | None]
+) -> dict[str, Any]:
+    """The frame columns of a chunk and its extra layers (None where absent).
+
+    Depth holds one frame more, to derive scene flow at the chunk's last frame.
+    """
+    chunk = ds.read_window(episode, cam, start, length, ["rgb", "intrinsics", "pose", "state", "action", "timestamp"])
+    lengths = {"depth": min(length + 1, n - start), "flow": length, "sceneflow": length, "captions": length}
+    for key, count in lengths.items():
+        col = columns[key]
+        try:
+            chunk[key] = ds.read_window(episode, cam, start, count, [col])[col] if col else None
+        except D4DError:
+            if key != "captions":
+                raise
+            chunk[key] = None
+    return chunk
+
+
+class _CameraLog:
+    """Logs one camera's frames; keeps the trajectory so far, the last caption and the entity paths logged."""
+
+    def __init__(self, rec, cam: str, max_points: int, first: bool) -> None:
+        import rerun as rr
+
+        self.rr, self.rec, self.cam, self.base = rr, rec, cam, f"world/{cam}"
+        self.max_points, self.first = max_points, first
+        self.logged: set[str] = set()
+        self.path: list[np.ndarray] = []
+        self.last_caption: str | None = None
+
+    def frame(self, t: int, i: int, chunk: dict[str, Any]) -> None:
+        """Log frame t (index i of the chunk) on the ``frame`` and ``time`` timelines."""
+        rr, rec, base = self.rr, self.rec, self.base
+        rec.set_time("frame", sequence=t)
+        rec.set_time("time", duration=float(chunk["timestamp"][i]))
+        rgb, pose, k = chunk["rgb"][i], chunk["pose"][i], chunk["intrinsics"][i]
+        self._camera(pose, k, rgb.shape[:2])
+        self._log(f"{base}/image/rgb", rr.Image(rgb))
+        depth, flow, sceneflow = chunk["depth"], chunk["flow"], chunk["sceneflow"]
+        if depth is not None:
+            self._log(f"{base}/image/depth", rr.DepthImage(depth[i], meter=1.0))
+        if flow is not None:
+            self._log(f"flow/{self.cam}", rr.Image(flow_to_rgb(flow[i])))
+        has_k = bool(np.all(np.isfinite(k)))
+        sf = sceneflow[i] if sceneflow is not None else None
+        if sf is None and flow is not None and depth is not None and i + 1 < len(depth) and has_k:
+            sf = derive_sceneflow(depth[i], depth[i + 1], flow[i], k)
+        if sf is not None and depth is not None and has_k:
+            _log_sceneflow(rec, f"{base}/sceneflow", depth[i], sf, k, rgb, self.max_points)
+            self.logged |= {f"{base}/sceneflow/points", f"{base}/sceneflow/motion"}
+        if self.first:
+            for key in ("state", "action"):
+                v = chunk[key][i]
+                if v.size and np.all(np.isfinite(v)):
+                    self._log(key, rr.Scalars(v.astype(np.float64)))
+        if chunk["captions"] is not None:
+            text = caption_text(chunk["captions"][i])
+            if text and text != self.last_caption:
+                self._log("captions", rr.TextLog(text))
+                self.last_caption = text
+
+    def _camera(self, pose: np.ndarray, k: np.ndarray, size: tuple[int, int]) -> None:
+        """The camera's pose and trajectory, and its pinhole, where known."""
+        rr, base = self.rr, self.base
+        if np.all(np.isfinite(pose)):
+            self._log(base, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
+            self.path.append(pose[:3, 3].copy())
+            self._log(f"world/trajectory/{self.cam}", rr.LineStrips3D([np.array(self.path)]))
+        if np.all(np.isfinite(k)):
+            h, w = size
+            pinhole = rr.Pinhole(image_from_camera=k, width=w, height=h, camera_xyz=rr.ViewCoordinates.RDF)
+            self._log(f"{base}/image", pinhole)
+
+    def _log(self, entity: str, value: Any) -> None:
+        self.rec.log(entity, value)
+        self.logged.add(entity)
 
 
 def _log_sceneflow(
@@ -194,11 +213,10 @@ def _log_sceneflow(
     h, w = depth.shape
     step = max(1, int(np.ceil(np.sqrt(h * w / max_points))))
     v, u = np.mgrid[0:h:step, 0:w:step]
-    d = depth[v, u]
+    points = unproject(depth[v, u], k, u.astype(np.float64), v.astype(np.float64))
     f = sf[v, u]
-    ok = (d > 0) & np.all(np.isfinite(f), axis=-1)
-    rays = np.stack([u[ok], v[ok], np.ones(ok.sum())], -1).astype(np.float64) @ np.linalg.inv(k).T
-    pts = rays * d[ok][:, None]
+    ok = np.all(np.isfinite(points), axis=-1) & np.all(np.isfinite(f), axis=-1)
+    pts = points[ok]
     colours = rgb[v, u][ok]
     rec.log(f"{entity}/points", rr.Points3D(pts, colors=colours, radii=0.002))
     rec.log(f"{entity}/motion", rr.Arrows3D(origins=pts, vectors=f[ok], colors=colours))

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from datasets4d.cli.common import add_engine_options
 from datasets4d.errors import D4DError
 
 
@@ -21,7 +22,8 @@ def parse_params(items: list[str]) -> dict[str, str]:
 
 
 def cmd_annotate(args: argparse.Namespace) -> int:
-    from datasets4d.engine.annotate import annotate
+    """Run the annotators (local engine, or a Ray cluster with ``--engine ray``) and print each one's report."""
+    from datasets4d.engine.local import annotate
 
     names = [n.strip() for chunk in args.with_ for n in chunk.split(",") if n.strip()]
     if not names:
@@ -62,9 +64,9 @@ def cmd_annotate(args: argparse.Namespace) -> int:
                 f"{r.name}: {len(r.done)} episode(s) annotated, {r.already} already done, "
                 f"{len(r.failed)} failed, {len(r.skipped)} skipped{rate}"
             )
-            for e, msg in sorted(r.failed.items()):
+            for _, msg in sorted(r.failed.items()):
                 print(f"  failed: {msg}", file=sys.stderr)
-            for e, msg in sorted(r.skipped.items()):
+            for _, msg in sorted(r.skipped.items()):
                 print(f"  skipped: {msg}", file=sys.stderr)
     return 1 if any(r.failed for r in reports) else 0
 
@@ -93,10 +95,7 @@ def register(subparsers) -> None:
         default=None,
         help="worker processes (local default 1: in this process; ray default: as many as the cluster fits)",
     )
-    s.add_argument("--engine", choices=["local", "ray"], default="local", help="where to run (default local)")
-    s.add_argument(
-        "--address", metavar="ADDR", help="ray: a running cluster (host:port or auto); default: start a local one"
-    )
+    add_engine_options(s)
     s.add_argument("--commit-every", type=int, default=8, metavar="N", help="episodes per atomic commit (default 8)")
     s.add_argument("--episodes", metavar="ID[,ID...]", help="only these episodes")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")

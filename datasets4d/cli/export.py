@@ -1,9 +1,11 @@
-"""`d4d export DS --format lerobot|webdataset|rynnworld4d --out DIR [--overwrite]`."""
+"""`d4d export DS --format FORMAT --out DIR [--overwrite]`: export to an installed layout (`d4d plugins` lists them)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+
+from datasets4d.util.plugins import EXPORTERS, names
 
 
 def _episodes(text: str | None) -> list[int] | None:
@@ -25,6 +27,7 @@ def _episodes(text: str | None) -> list[int] | None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    """Export the dataset (or some episodes) and print the exporter's report."""
     from datasets4d.core.dataset import Dataset
     from datasets4d.export import export
 
@@ -56,9 +59,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    """Add the `export` subcommand; the formats are the installed exporters (entry points)."""
     s = subparsers.add_parser("export", help="export to LeRobot v3, WebDataset shards or the RynnWorld-4D layout")
     s.add_argument("dataset", metavar="DS")
-    s.add_argument("--format", required=True, choices=["lerobot", "webdataset", "rynnworld4d"])
+    s.add_argument("--format", required=True, choices=names(EXPORTERS))
     s.add_argument("--out", required=True, metavar="DIR")
     s.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty DIR")
     s.add_argument("--episodes", metavar="IDS", help="export only these episodes, e.g. 0,3,5-9")

@@ -7,6 +7,7 @@ import json
 
 
 def cmd_query(args: argparse.Namespace) -> int:
+    """Run the statement and print its rows as a table (or JSON)."""
     from datasets4d.analysis.query import format_table, run_query, to_jsonable
     from datasets4d.core.dataset import Dataset
 
@@ -19,6 +20,7 @@ def cmd_query(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    """Add the `query` subcommand."""
     s = subparsers.add_parser(
         "query",
         help="read-only SQL over the dataset's metadata",

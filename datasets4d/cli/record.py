@@ -13,10 +13,12 @@ import signal
 import sys
 import threading
 
+from datasets4d.cli.common import add_rgb_options, rgb_columns
 from datasets4d.errors import D4DError, SourceError
 
 
 def register(subparsers) -> None:
+    """Add the `record` subcommand."""
     s = subparsers.add_parser("record", help="record a live source (zenoh/KEYEXPR) into a dataset")
     s.add_argument("source", metavar="zenoh/KEYEXPR", help="key expression prefix: records KEYEXPR/** (see FORMAT.md)")
     s.add_argument("--into", required=True, metavar="DS")
@@ -35,83 +37,26 @@ def register(subparsers) -> None:
     )
     s.add_argument("--latency", type=float, default=1.0, metavar="S", help="how long a frame waits for its partners")
     s.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="intrinsics for cameras without camera_info")
-    s.add_argument("--rgb-codec", choices=["jpeg", "png", "h264", "av1"], help="RGB codec of a new dataset")
-    s.add_argument("--quality", type=int, help="JPEG quality or video CRF")
+    add_rgb_options(s, "RGB codec of a new dataset")
     s.add_argument("--json", action="store_true", help="print the report as JSON")
     s.set_defaults(func=cmd_record)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from datasets4d.cli.main import _rgb_spec
-    from datasets4d.core.dataset import Dataset
-    from datasets4d.errors import DatasetNotFound
-    from datasets4d.sources.ros.rosbag import parse_intrinsics
-    from datasets4d.sources.zenoh.recorder import ZenohRecorder, format_report, zenoh_config
-
+    """Record until --duration or Ctrl-C, committing each episode as it ends; then print the report."""
     scheme, _, key = args.source.partition("/")
     if scheme != "zenoh" or not key.strip("/"):
         raise D4DError(f"{args.source}: expected zenoh/KEYEXPR (e.g. zenoh/robot1)")
-    columns = {"rgb": _rgb_spec(args.rgb_codec, args.quality)} if args.rgb_codec else None
-    try:
-        ds = Dataset.open(args.into)
-        if columns:
-            Dataset.create(args.into, columns=columns, exist_ok=True)
-    except DatasetNotFound:
-        ds = Dataset.create(args.into, columns=columns)
-
-    rec = ZenohRecorder(
-        key,
-        zenoh_config(args.connect, args.listen, args.multicast_scouting),
-        buffer=args.buffer,
-        tolerance_s=args.sync_tolerance,
-        latency_s=args.latency,
-        intrinsics=parse_intrinsics(args.intrinsics),
-        episode_seconds=args.episode_seconds,
-    )
-    interrupts = {"n": 0}
-
-    def on_sigint(signum, frame):
-        interrupts["n"] += 1
-        if interrupts["n"] > 1:
-            raise KeyboardInterrupt
-        print("d4d record: stopping; committing what arrived (Ctrl-C again to abort)", file=sys.stderr, flush=True)
-        rec.stop()
-
-    old = signal.signal(signal.SIGINT, on_sigint)
-    timer = threading.Timer(args.duration, rec.stop) if args.duration else None
-    committed: list[tuple[int, int]] = []
-    try:
-        rec.start()
-        if timer:
-            timer.daemon = True
-            timer.start()
-        print(
-            f"recording {key}/** into {args.into}"
-            + (f" for {args.duration:g} s" if args.duration else " (Ctrl-C to stop)"),
-            file=sys.stderr,
-            flush=True,
-        )
-        with ds.writer(purpose=f"record zenoh/{key}") as w:
-            for ep in rec.episodes():
-                try:
-                    eid = w.add(ep)
-                except SourceError as e:
-                    print(f"d4d record: episode skipped: {e}", file=sys.stderr)
-                    continue
-                w.commit()
-                n = w.ds.episode_info(eid).num_frames
-                committed.append((eid, n))
-                print(f"committed episode {eid}: {n} frames", file=sys.stderr, flush=True)
-    finally:
-        if timer:
-            timer.cancel()
-        rec.close()
-        signal.signal(signal.SIGINT, old)
+    ds = _open_or_create(args.into, rgb_columns(args))
+    rec = _recorder(args, key)
+    committed = _record(rec, ds, args, key)
     report = rec.report()
     report["episodes"] = [{"episode": e, "frames": n} for e, n in committed]
     if args.json:
         print(json.dumps(report, indent=1))
     else:
+        from datasets4d.sources.zenoh.recorder import format_report
+
         print(f"recorded {len(committed)} episode(s) into {args.into}: {format_report(report)}")
     if not committed:
         heard = sum(v.received for v in rec.stats.values())
@@ -124,3 +69,83 @@ def cmd_record(args: argparse.Namespace) -> int:
             )
         )
     return 0
+
+
+def _open_or_create(uri: str, columns: dict | None):
+    """The dataset at `uri`, created (with `columns`) when there is none."""
+    from datasets4d.core.dataset import Dataset
+    from datasets4d.errors import DatasetNotFound
+
+    try:
+        ds = Dataset.open(uri)
+        if columns:
+            Dataset.create(uri, columns=columns, exist_ok=True)
+    except DatasetNotFound:
+        ds = Dataset.create(uri, columns=columns)
+    return ds
+
+
+def _recorder(args: argparse.Namespace, key: str):
+    """The zenoh recorder of KEYEXPR/** configured by the command's options."""
+    from datasets4d.sources.ros.options import parse_intrinsics
+    from datasets4d.sources.zenoh.config import zenoh_config
+    from datasets4d.sources.zenoh.recorder import ZenohRecorder
+
+    return ZenohRecorder(
+        key,
+        zenoh_config(args.connect, args.listen, args.multicast_scouting),
+        buffer=args.buffer,
+        tolerance_s=args.sync_tolerance,
+        latency_s=args.latency,
+        intrinsics=parse_intrinsics(args.intrinsics),
+        episode_seconds=args.episode_seconds,
+    )
+
+
+def _record(rec, ds, args: argparse.Namespace, key: str) -> list[tuple[int, int]]:
+    """Run the recorder, committing each episode; the first Ctrl-C stops it, a second aborts."""
+    interrupts = {"n": 0}
+
+    def on_sigint(signum, frame):
+        interrupts["n"] += 1
+        if interrupts["n"] > 1:
+            raise KeyboardInterrupt
+        print("d4d record: stopping; committing what arrived (Ctrl-C again to abort)", file=sys.stderr, flush=True)
+        rec.stop()
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    timer = threading.Timer(args.duration, rec.stop) if args.duration else None
+    try:
+        rec.start()
+        if timer:
+            timer.daemon = True
+            timer.start()
+        print(
+            f"recording {key}/** into {args.into}"
+            + (f" for {args.duration:g} s" if args.duration else " (Ctrl-C to stop)"),
+            file=sys.stderr,
+            flush=True,
+        )
+        return _commit_episodes(rec, ds, key)
+    finally:
+        if timer:
+            timer.cancel()
+        rec.close()
+        signal.signal(signal.SIGINT, old)
+
+
+def _commit_episodes(rec, ds, key: str) -> list[tuple[int, int]]:
+    """Write and commit each episode the recorder assembles; returns (episode id, frames) of each."""
+    committed: list[tuple[int, int]] = []
+    with ds.writer(purpose=f"record zenoh/{key}") as w:
+        for ep in rec.episodes():
+            try:
+                eid = w.add(ep)
+            except SourceError as e:
+                print(f"d4d record: episode skipped: {e}", file=sys.stderr)
+                continue
+            w.commit()
+            n = w.ds.episode_info(eid).num_frames
+            committed.append((eid, n))
+            print(f"committed episode {eid}: {n} frames", file=sys.stderr, flush=True)
+    return committed

@@ -7,8 +7,11 @@ import json
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
+    """Print the statistics; write the HTML report and the LeRobot stats.json when asked."""
+    from datasets4d.analysis.lerobot_stats import write_lerobot_stats
+    from datasets4d.analysis.stats import compute_stats, load_episodes
+    from datasets4d.analysis.stats_text import format_stats
     from datasets4d.core.dataset import Dataset
-    from datasets4d.summaries.stats import compute_stats, format_stats, load_episodes, write_lerobot_stats
 
     ds = Dataset.open(args.dataset)
     rows = load_episodes(ds)
@@ -32,6 +35,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    """Add the `stats` subcommand."""
     s = subparsers.add_parser("stats", help="dataset statistics (from per-episode summaries; no frame blobs read)")
     s.add_argument("dataset", metavar="DS")
     s.add_argument(

@@ -13,6 +13,7 @@ import os
 
 
 def register(subparsers) -> None:
+    """Add the `train` subcommand."""
     s = subparsers.add_parser("train", help="train the reference world model or policy on a dataset")
     s.add_argument("kind", choices=["world-model", "policy"])
     s.add_argument("--data", required=True, metavar="DS", help="dataset to train on")
@@ -31,6 +32,7 @@ def register(subparsers) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """Train (resuming when asked) and print where the run, checkpoint and model are."""
     from trainers.config import load_config, tiny_raw
     from trainers.loop import load_world_model, train
 

@@ -7,6 +7,7 @@ import json
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    """Write the episode's recording and print what it holds."""
     from datasets4d.analysis.view import write_recording
     from datasets4d.core.dataset import Dataset
     from datasets4d.errors import D4DError
@@ -27,6 +28,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    """Add the `view` subcommand."""
     s = subparsers.add_parser("view", help="write an episode as a Rerun recording (.rrd)")
     s.add_argument("dataset", metavar="DS")
     s.add_argument("--episode", type=int, required=True, metavar="ID")

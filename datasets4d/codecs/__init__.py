@@ -13,7 +13,9 @@ Two kinds exist:
   every frame index that is a multiple of ``gop`` (segments of ``gop``
   frames), so any window decodes from its segment's keyframe on.
   ``encoder(width, height)`` returns a stateful :class:`VideoEncoder`;
-  ``decode(packets)`` decodes a run of packets that starts at a keyframe.
+  ``decode(packets)`` decodes a run of packets that starts at a keyframe, and
+  ``decode_into(packets, out, wanted)`` decodes such a run straight into chosen
+  rows of a caller's array (how the loaders fill a whole batch).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Any, ClassVar, Iterable, Sequence
+from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence
 
 import av
 import cv2
@@ -198,55 +198,110 @@ class VideoCodec:
         n = len(packets)
         if not 0 <= skip <= n:
             raise CodecError(f"{self.name}: skip={skip} outside 0..{n}")
-        ctx = av.CodecContext.create(self.decoder_name, "r")
-        ctx.thread_count = 1
-        out: np.ndarray | None = None
-        scratch = np.empty(0, np.uint8)
-        size = (0, 0)
-        count = 0
-
-        def take(frames: list[av.VideoFrame]) -> None:
-            nonlocal out, scratch, size, count
-            for frame in frames:
-                if count >= n:
-                    raise CodecError(f"{self.name}: more frames than the {n} packets")
-                if frame.is_corrupt:
-                    raise CodecError(f"{self.name}: frame {count} of {n} decoded corrupt")
-                if count >= skip:
-                    if out is None:
-                        if frame.width % 2 or frame.height % 2:
-                            raise CodecError(f"{self.name}: odd coded size {frame.width}x{frame.height}")
-                        out = self._alloc(n - skip, frame, width, height)
-                        size = (frame.width, frame.height)
-                        scratch = np.empty(frame.width * frame.height * 3 // 2, np.uint8)
-                    if (frame.width, frame.height) != size or frame.format.name != "yuv420p":
-                        raise CodecError(
-                            f"{self.name}: frame {count} is {frame.format.name} {frame.width}x{frame.height},"
-                            f" expected yuv420p {size[0]}x{size[1]}"
-                        )
-                    i420_to_rgb(frame, scratch, out[count - skip])
-                count += 1
-
-        try:
-            for i, data in enumerate(packets):
-                if len(data) == 0:
-                    raise CodecError(f"{self.name}: packet {i} of {n} is empty")
-                take(ctx.decode(av.Packet(data)))
-            take(ctx.decode(None))
-        except av.FFmpegError as exc:
-            raise CodecError(f"{self.name}: corrupt stream (frame {count} of {n}): {exc}") from None
-        if count != n:
-            raise CodecError(f"{self.name}: {n} packets gave {count} frames (corrupt, or packets[0] is not a keyframe)")
+        wanted = {k: (k - skip,) for k in range(skip, n)}
+        out = self._decode(packets, wanted, lambda frame: self._alloc(n - skip, frame, width, height))
         if out is None:
             out = np.empty((0, height or 0, width or 0, 3), np.uint8)
         return out
 
+    def decode_into(self, packets: Sequence[BytesLike], out: np.ndarray, wanted: Mapping[int, Sequence[int]]) -> None:
+        """Decode packets (``packets[0]`` a keyframe) into a caller's buffer: frame k -> ``out[i]`` for i in wanted[k].
+
+        The batched form of :meth:`decode` for readers that gather the segments of many
+        windows at once (the loaders decode every clip of a batch straight into the batch
+        array). Frames not in ``wanted`` are decoded but not converted; rows of ``out``
+        not named in ``wanted`` are left as they are. ``out`` is uint8 [N, H, W, 3]; an H x W
+        smaller than the coded size crops it (the even-padded odd sizes).
+        """
+        self._decode(packets, wanted, lambda frame: self._check_size(out, frame))
+
+    def _decode(
+        self,
+        packets: Sequence[BytesLike],
+        wanted: Mapping[int, Sequence[int]],
+        target: Callable[[av.VideoFrame], np.ndarray],
+    ) -> np.ndarray | None:
+        """Run one fresh decoder over the packets; `target(first wanted frame)` gives the output array."""
+        n = len(packets)
+        ctx = av.CodecContext.create(self.decoder_name, "r")
+        ctx.thread_count = 1
+        run = _Conversion(self.name, n, wanted, target)
+        try:
+            for i, data in enumerate(packets):
+                if len(data) == 0:
+                    raise CodecError(f"{self.name}: packet {i} of {n} is empty")
+                run.take(ctx.decode(av.Packet(data)))
+            run.take(ctx.decode(None))
+        except av.FFmpegError as exc:
+            raise CodecError(f"{self.name}: corrupt stream (frame {run.count} of {n}): {exc}") from None
+        if run.count != n:
+            raise CodecError(
+                f"{self.name}: {n} packets gave {run.count} frames (corrupt, or packets[0] is not a keyframe)"
+            )
+        return run.out
+
     def _alloc(self, n: int, frame: av.VideoFrame, width: int | None, height: int | None) -> np.ndarray:
         """The output array for ``n`` frames, cropped to width x height (checked against the coded size)."""
         w, h = width or frame.width, height or frame.height
+        self._check_fits(w, h, frame)
+        return np.empty((n, h, w, 3), np.uint8)
+
+    def _check_size(self, out: np.ndarray, frame: av.VideoFrame) -> np.ndarray:
+        """A caller's output array, checked to be uint8 [N, H, W, 3] within the coded size."""
+        if out.dtype != np.uint8 or out.ndim != 4 or out.shape[-1] != 3:
+            raise CodecError(f"{self.name}: the output must be uint8 [N, H, W, 3], got {shape_str(out)}")
+        self._check_fits(out.shape[2], out.shape[1], frame)
+        return out
+
+    def _check_fits(self, w: int, h: int, frame: av.VideoFrame) -> None:
         if w > frame.width or h > frame.height:
             raise CodecError(f"{self.name}: asked for {w}x{h}, stream is {frame.width}x{frame.height}")
-        return np.empty((n, h, w, 3), np.uint8)
+
+
+class _Conversion:
+    """The frames of one decoder run: checked, counted, and the wanted ones converted into their rows."""
+
+    def __init__(
+        self,
+        name: str,
+        n: int,
+        wanted: Mapping[int, Sequence[int]],
+        target: Callable[[av.VideoFrame], np.ndarray],
+    ) -> None:
+        self.name, self.n, self.wanted, self.target = name, n, wanted, target
+        self.out: np.ndarray | None = None
+        self.scratch = np.empty(0, np.uint8)
+        self.size = (0, 0)
+        self.count = 0
+
+    def take(self, frames: Iterable[av.VideoFrame]) -> None:
+        """Check and count decoded frames; convert those wanted."""
+        for frame in frames:
+            if self.count >= self.n:
+                raise CodecError(f"{self.name}: more frames than the {self.n} packets")
+            if frame.is_corrupt:
+                raise CodecError(f"{self.name}: frame {self.count} of {self.n} decoded corrupt")
+            rows = self.wanted.get(self.count)
+            if rows:
+                self._convert(frame, rows)
+            self.count += 1
+
+    def _convert(self, frame: av.VideoFrame, rows: Sequence[int]) -> None:
+        if self.out is None:
+            if frame.width % 2 or frame.height % 2:
+                raise CodecError(f"{self.name}: odd coded size {frame.width}x{frame.height}")
+            self.out = self.target(frame)
+            self.size = (frame.width, frame.height)
+            self.scratch = np.empty(frame.width * frame.height * 3 // 2, np.uint8)
+        if (frame.width, frame.height) != self.size or frame.format.name != "yuv420p":
+            raise CodecError(
+                f"{self.name}: frame {self.count} is {frame.format.name} {frame.width}x{frame.height},"
+                f" expected yuv420p {self.size[0]}x{self.size[1]}"
+            )
+        first = self.out[rows[0]]
+        i420_to_rgb(frame, self.scratch, first)
+        for i in rows[1:]:
+            self.out[i] = first
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ replacing the card) are invisible to readers and rolled back by the next writer.
 from __future__ import annotations
 
 import json
-import time
+import os
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
@@ -18,18 +18,16 @@ import numpy as np
 import pyarrow as pa
 
 from datasets4d.codecs import from_spec
+from datasets4d.core.writer import EpisodeWriter
 from datasets4d.errors import D4DError, DatasetNotFound, SchemaMismatch, WindowError
 from datasets4d.format import storage
+from datasets4d.format.card import code_version, now_iso, table_uri
+from datasets4d.format.layout import frame_row
 from datasets4d.format.schema import (
-    ANNOTATIONS_DIR,
     CARD_NAME,
     EPISODES_SCHEMA,
-    EPISODES_TABLE,
     FORMAT_VERSION,
     FRAMES_SCHEMA,
-    FRAMES_TABLE,
-    SUMMARIES_TABLE,
-    annotation_schema,
     check_major,
 )
 
@@ -40,21 +38,6 @@ DEFAULT_COLUMNS = {
 
 #: Per-frame metadata columns (no blobs): what query/stats read.
 META_COLUMNS = ("episode", "camera", "frame", "timestamp", "width", "height", "intrinsics", "pose", "state", "action")
-
-
-def code_version() -> str:
-    """This library's version, recorded in provenance."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return f"datasets4d {version('datasets4d')}"
-    except PackageNotFoundError:
-        return "datasets4d (source tree)"
-
-
-def now_iso() -> str:
-    """UTC time as ISO 8601, for cards and provenance."""
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
 @dataclass(frozen=True)
@@ -69,7 +52,7 @@ class EpisodeInfo:
 
     def row(self, camera: str, frame: int) -> int:
         """Row of (camera, frame) in `frames`: rows are frame-major, cameras interleaved."""
-        return self.row_offset + frame * len(self.cameras) + self.cameras.index(camera)
+        return frame_row(self.row_offset, frame, len(self.cameras), self.cameras.index(camera))
 
 
 class Dataset:
@@ -121,16 +104,14 @@ class Dataset:
                 )
             return ds
         if not storage.is_object_store(uri):
-            import os
-
             if os.path.isdir(uri) and os.listdir(uri):
                 raise SchemaMismatch(f"{uri} exists and is not empty; choose a new folder for the dataset")
         opts = storage.storage_options()
         frames = lance.write_dataset(
-            FRAMES_SCHEMA.empty_table(), storage.join(uri, FRAMES_TABLE), mode="create", storage_options=opts
+            FRAMES_SCHEMA.empty_table(), table_uri(uri, "frames"), mode="create", storage_options=opts
         )
         episodes = lance.write_dataset(
-            EPISODES_SCHEMA.empty_table(), storage.join(uri, EPISODES_TABLE), mode="create", storage_options=opts
+            EPISODES_SCHEMA.empty_table(), table_uri(uri, "episodes"), mode="create", storage_options=opts
         )
         card = {
             "format": "datasets4d",
@@ -155,14 +136,8 @@ class Dataset:
         return int(self.card["commit"])
 
     def table_uri(self, name: str) -> str:
-        """URI of a table by its card name (``frames``, ``episodes`` or an annotation)."""
-        if name == "frames":
-            return storage.join(self.uri, FRAMES_TABLE)
-        if name == "episodes":
-            return storage.join(self.uri, EPISODES_TABLE)
-        if name == SUMMARIES_TABLE:
-            return storage.join(self.uri, f"{SUMMARIES_TABLE}.lance")
-        return storage.join(self.uri, ANNOTATIONS_DIR, f"{name}.lance")
+        """URI of a table by its card name (``frames``, ``episodes``, ``summaries`` or an annotation)."""
+        return table_uri(self.uri, name)
 
     def _open_table(self, name: str, version: int) -> lance.LanceDataset:
         uri = self.table_uri(name)
@@ -294,7 +269,8 @@ class Dataset:
         length = info.num_frames - start if length is None else length
         if start < 0 or length <= 0 or start + length > info.num_frames:
             raise WindowError(
-                f"episode {episode} camera {camera}: window [{start}, {start + length}) outside its {info.num_frames} frames"
+                f"episode {episode} camera {camera}: window [{start}, {start + length}) "
+                f"outside its {info.num_frames} frames"
             )
         columns = list(columns or ("rgb", "depth", "intrinsics", "pose", "state", "action", "timestamp"))
         out: dict[str, np.ndarray] = {}
@@ -370,15 +346,17 @@ class Dataset:
 
     # ----- writing -------------------------------------------------------------------------------
 
-    def writer(self, purpose: str = "write", wait_s: float = 0.0, **options: Any):
-        """An :class:`~datasets4d.writer.EpisodeWriter`; one atomic commit when its block ends."""
-        from datasets4d.core.writer import EpisodeWriter
-
+    def writer(self, purpose: str = "write", wait_s: float = 0.0, **options: Any) -> EpisodeWriter:
+        """An :class:`~datasets4d.core.writer.EpisodeWriter`; one atomic commit when its block ends."""
         return EpisodeWriter(self, purpose=purpose, wait_s=wait_s, **options)
 
     def reopen(self) -> "Dataset":
         """A fresh view at the latest commit."""
         return Dataset.open(self.uri)
+
+    def at_card(self, card: dict[str, Any]) -> "Dataset":
+        """A view of this dataset at `card`, a card this process has just committed (not read again)."""
+        return Dataset(self.uri, card)
 
 
 def open_dataset(uri: str) -> Dataset:
@@ -389,8 +367,3 @@ def open_dataset(uri: str) -> Dataset:
 def create_dataset(uri: str, columns: dict[str, dict] | None = None, exist_ok: bool = False) -> Dataset:
     """Create a new, empty dataset (codecs per column, e.g. ``{"rgb": {"codec": "jpeg", "quality": 90}}``)."""
     return Dataset.create(uri, columns=columns, exist_ok=exist_ok)
-
-
-def annotation_table_schema(entry: dict[str, Any]) -> pa.Schema:
-    """Arrow schema of an annotation table from its card entry: key columns + binary blobs."""
-    return annotation_schema({c: pa.binary() for c in entry["columns"]})

@@ -7,8 +7,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datasets4d.core.dataset import Dataset, annotation_table_schema
+from datasets4d.core.dataset import Dataset
 from datasets4d.errors import D4DError
+from datasets4d.format.card import annotation_table_schema
 from datasets4d.format.schema import EPISODES_SCHEMA, FRAMES_SCHEMA
 
 
@@ -23,9 +24,11 @@ class Report:
 
     @property
     def ok(self) -> bool:
+        """No problem found."""
         return not self.problems
 
     def to_dict(self) -> dict:
+        """The report as JSON-able data (``d4d verify --json``)."""
         return {
             "uri": self.uri,
             "commit": self.commit,
@@ -102,17 +105,24 @@ def _check(ds: Dataset, rep: Report, full: bool, sample: int, seed: int) -> None
         ts = ts_col[sl].reshape(info.num_frames, len(info.cameras))
         if (np.diff(ts, axis=0) < 0).any():
             rep.problems.append(f"episode {e}: timestamps go backwards")
+    _check_annotations(ds, rep)
+    _check_decode(ds, rep, full, sample, seed)
+
+
+def _check_annotations(ds: Dataset, rep: Report) -> None:
+    """Every annotation table has its entry's schema and one row per frame of each (episode, camera) it covers."""
+    episodes = set(ds.episode_ids())
     for name, entry in ds.annotations().items():
         table = ds.annotation_table(name)
         rep.problems += _schema_problems(f"annotation {name}", table.schema, annotation_table_schema(entry))
         for (e, cam), (_, count) in ds.annotation_index(name).items():
-            if e not in ds._episode_index():
+            if e not in episodes:
                 rep.problems.append(f"annotation {name}: rows for unknown episode {e}")
             elif count != ds.episode_info(e).num_frames:
                 rep.problems.append(
-                    f"annotation {name}: episode {e} camera {cam} has {count} rows, episode has {ds.episode_info(e).num_frames} frames"
+                    f"annotation {name}: episode {e} camera {cam} has {count} rows, "
+                    f"episode has {ds.episode_info(e).num_frames} frames"
                 )
-    _check_decode(ds, rep, full, sample, seed)
 
 
 def _check_decode(ds: Dataset, rep: Report, full: bool, sample: int, seed: int) -> None:

@@ -1,8 +1,9 @@
-"""Execution engines: ``local`` (datasets4d.annotate / datasets4d.ingest) and ``ray`` (a Ray cluster).
+"""Execution engines: ``local`` (datasets4d.engine.local / datasets4d.engine.ingest) and ``ray`` (a Ray cluster).
 
-Both run the same plugins through the same per-episode functions and commit through
-:func:`datasets4d.writer.commit_tables`, so they write the same rows. Ray is imported
-only inside the ray engine's functions.
+Both run the same plan (:mod:`datasets4d.engine.plan`) through the same per-episode worker
+(:mod:`datasets4d.engine.worker`) and commit through :mod:`datasets4d.engine.batching` and
+:func:`datasets4d.core.commit.commit_tables`, so they write the same rows. Ray is imported
+only inside the Ray engine's functions (:mod:`datasets4d.engine.ray_cluster`).
 """
 
 ENGINES = ("local", "ray")

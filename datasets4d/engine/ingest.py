@@ -9,7 +9,7 @@ from typing import Any, Iterable, Iterator
 from tqdm import tqdm
 
 from datasets4d.core.dataset import Dataset
-from datasets4d.errors import D4DError, DatasetNotFound
+from datasets4d.errors import D4DError
 from datasets4d.format.records import FrameData
 from datasets4d.sources.base import resolve_source
 
@@ -26,6 +26,7 @@ class IngestResult:
     frames: int = 0
 
     def to_dict(self) -> dict[str, Any]:
+        """The result as JSON-able data (``d4d ingest --json``)."""
         return {
             "added_episodes": len(self.added),
             "skipped_duplicates": self.skipped_duplicates,
@@ -66,12 +67,7 @@ def ingest(
     uris = list(uris)
     # bad URIs fail before anything is created; `strict` also reaches sources that drop bad frames themselves
     sources = [resolve_source(u, kind, strict=strict, **options) for u in uris]
-    try:
-        ds = Dataset.open(into)
-        if columns:
-            Dataset.create(into, columns=columns, exist_ok=True)  # refuses a codec mismatch
-    except DatasetNotFound:
-        ds = Dataset.create(into, columns=columns)
+    ds = Dataset.create(into, columns=columns, exist_ok=True)  # an existing one must have the same codecs
     result = IngestResult()
     with ds.writer(purpose=f"ingest {', '.join(uris)[:200]}", wait_s=wait_s) as w:
         known = set(w.ds.episodes_table()["source_checksum"].to_pylist())

@@ -1,51 +1,39 @@
 """Exports of a dataset into other training layouts: LeRobot v3, WebDataset shards, RynnWorld-4D.
 
-An exporter is a class with `name`, `description` and
-``export(ds, out: Path, episodes: list[dict], **options) -> dict``; the built-in ones are
-also registered under the entry-point group ``datasets4d.exporters``, where a user's
-package can add its own. :func:`export` writes into a hidden sibling folder and renames it
-into place when the export succeeded, so OUT never holds half an export.
+An exporter subclasses :class:`datasets4d.export.base.Exporter` (`name`, `description`,
+``export(ds, out: Path, episodes: list[dict], **options) -> dict``) and is registered under the
+entry-point group ``datasets4d.exporters``, where the built-in ones are too and a user's package
+can add its own. :func:`export` writes into a hidden sibling folder and renames it into place when
+the export succeeded, so OUT never holds half an export.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
 from datasets4d.core.dataset import Dataset
-from datasets4d.errors import D4DError
+from datasets4d.export.base import Exporter, ExportError, load_exporters
+from datasets4d.util.plugins import check_loaded
 
-ENTRY_POINT_GROUP = "datasets4d.exporters"
-BUILTIN = {
-    "lerobot": "datasets4d.export.lerobot:LeRobotExporter",
-    "webdataset": "datasets4d.export.webdataset:WebDatasetExporter",
-    "rynnworld4d": "datasets4d.export.rynnworld4d:RynnWorld4DExporter",
-}
-
-
-class ExportError(D4DError):
-    """An export that cannot be done as asked (names the reason)."""
+__all__ = ["ExportError", "Exporter", "export", "exporter_class", "exporter_names", "select_episodes"]
 
 
 def exporter_names() -> list[str]:
-    """Installed export formats (entry points and the built-in ones)."""
-    return sorted({ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)} | set(BUILTIN))
+    """Installed export formats (those that failed to load included: using one says why)."""
+    found = load_exporters()
+    return sorted(set(found) | set(found.failed))
 
 
-def exporter_class(fmt: str) -> type:
-    """The exporter class of a format: an entry point of that name, else the built-in one."""
-    import importlib
-
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name == fmt:
-            return ep.load()
-    if fmt not in BUILTIN:
+def exporter_class(fmt: str) -> type[Exporter]:
+    """The exporter class of a format, from the installed exporters."""
+    found = load_exporters()
+    if fmt not in found:
+        check_loaded(found, fmt)
         raise ExportError(f"unknown export format {fmt!r} (installed: {', '.join(exporter_names())})")
-    module, attr = BUILTIN[fmt].split(":")
-    return getattr(importlib.import_module(module), attr)
+    return found[fmt]
 
 
 def select_episodes(ds: Dataset, episodes: list[int] | None) -> list[dict[str, Any]]:

@@ -2,7 +2,7 @@
 
 ```
 OUT/meta/info.json                                   codebase_version v3.0, fps, features, paths
-OUT/meta/stats.json                                  from the summaries (datasets4d.stats.lerobot_stats)
+OUT/meta/stats.json                                  from the summaries (datasets4d.analysis.lerobot_stats)
 OUT/meta/tasks.parquet                               task text (index) -> task_index
 OUT/meta/episodes/chunk-000/file-000.parquet         per episode: length, index range, file indices, timestamps, stats
 OUT/data/chunk-CCC/file-FFF.parquet                  one file per episode: state, action, timestamp, indices
@@ -18,15 +18,17 @@ image sizes and state/action lengths, as a LeRobot dataset has one feature set.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from datasets4d.analysis.lerobot_stats import lerobot_stats
+from datasets4d.analysis.stats import load_episodes
 from datasets4d.core.dataset import Dataset
-from datasets4d.export import ExportError
+from datasets4d.export.base import Exporter, ExportError, progress_bar
 from datasets4d.export.video import Mp4Writer
-from datasets4d.summaries.stats import lerobot_stats, load_episodes
 
 CHUNK_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -35,6 +37,7 @@ READ = 64  # frames decoded per window
 
 
 def camera_key(cam: str) -> str:
+    """The LeRobot feature name of a camera's video."""
     return f"observation.images.{cam}"
 
 
@@ -92,94 +95,112 @@ def _features(first: dict, meta: dict) -> dict[str, dict]:
     return feats
 
 
-class LeRobotExporter:
+@dataclass
+class _Run:
+    """What every episode of one export shares."""
+
+    ds: Dataset
+    out: Path
+    features: dict[str, dict]
+    fps: int
+    crf: int
+    tasks: dict[str, int]
+    bar: Any
+
+
+class LeRobotExporter(Exporter):
+    """LeRobot v3.0: one parquet file and one H.264 video per camera for each episode, plus meta/."""
+
     name = "lerobot"
     description = "LeRobot v3.0 (parquet + H.264 videos + meta), loadable by lerobot.datasets.LeRobotDataset"
 
     def export(
         self, ds: Dataset, out: Path, episodes: list[dict], crf: int = 18, progress: bool = True, **_: Any
     ) -> dict:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
+        """Write the episodes (renumbered 0..N-1) and meta/; returns frame and task counts and the features."""
         first = _check_uniform(episodes)
         wanted = {r["episode"] for r in episodes}
         rows = [r for r in load_episodes(ds) if r["episode"] in wanted]
-        meta = rows[0]["meta"]
-        features = _features(first, meta)
-        fps = int(round(first["fps"]))
         tasks = {t: i for i, t in enumerate(dict.fromkeys(r["task"] or "" for r in rows))}
-        bar = _bar(progress, sum(r["num_frames"] * len(r["cameras"]) for r in rows))
+        run = _Run(ds, out, _features(first, rows[0]["meta"]), int(round(first["fps"])), crf, tasks, None)
+        run.bar = progress_bar(progress, rows, "lerobot")
         ep_records = []
         index = 0
         for new_id, r in enumerate(rows):
-            chunk, file = divmod(new_id, CHUNK_SIZE)
-            n = r["num_frames"]
-            table = self._episode_table(ds, r, new_id, index, tasks[r["task"] or ""], features, fps)
-            path = out / DATA_PATH.format(chunk_index=chunk, file_index=file)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(table, path)
-            rec: dict[str, Any] = {
-                "episode_index": new_id,
-                "tasks": [r["task"] or ""],
-                "length": n,
-                "data/chunk_index": chunk,
-                "data/file_index": file,
-                "dataset_from_index": index,
-                "dataset_to_index": index + n,
-            }
-            for cam in r["cameras"]:
-                key = camera_key(cam)
-                vpath = out / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
-                vpath.parent.mkdir(parents=True, exist_ok=True)
-                self._write_video(ds, r, cam, vpath, fps, crf, bar)
-                rec.update(
-                    {
-                        f"videos/{key}/chunk_index": chunk,
-                        f"videos/{key}/file_index": file,
-                        f"videos/{key}/from_timestamp": 0.0,
-                        f"videos/{key}/to_timestamp": n / fps,
-                    }
-                )
-            ep_stats = lerobot_stats(ds, [r], camera_keys={c: camera_key(c) for c in r["cameras"]})
-            ep_stats["episode_index"] = {
-                k: ([float(new_id)] if k != "count" else v) for k, v in ep_stats["episode_index"].items()
-            }
-            ep_stats["index"] = {
-                k: ([x + index for x in v] if k not in ("count", "std") else v) for k, v in ep_stats["index"].items()
-            }
-            for feat, st in ep_stats.items():
-                for stat, value in st.items():
-                    rec[f"stats/{feat}/{stat}"] = value
-            rec["meta/episodes/chunk_index"], rec["meta/episodes/file_index"] = 0, 0
-            ep_records.append(rec)
-            index += n
-        if bar is not None:
-            bar.close()
+            ep_records.append(self._write_episode(run, r, new_id, index))
+            index += r["num_frames"]
+        if run.bar is not None:
+            run.bar.close()
+        self._write_meta(run, first, rows, ep_records, index)
+        return {"frames": index, "tasks": len(tasks), "features": list(run.features)}
+
+    def _write_episode(self, run: _Run, r: dict, new_id: int, index: int) -> dict[str, Any]:
+        """Write an episode's data file and videos; returns its row of meta/episodes."""
+        import pyarrow.parquet as pq
+
+        chunk, file = divmod(new_id, CHUNK_SIZE)
+        n = r["num_frames"]
+        table = self._episode_table(run.ds, r, new_id, index, run.tasks[r["task"] or ""], run.features, run.fps)
+        path = run.out / DATA_PATH.format(chunk_index=chunk, file_index=file)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, path)
+        rec: dict[str, Any] = {
+            "episode_index": new_id,
+            "tasks": [r["task"] or ""],
+            "length": n,
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": index,
+            "dataset_to_index": index + n,
+        }
+        for cam in r["cameras"]:
+            key = camera_key(cam)
+            vpath = run.out / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
+            vpath.parent.mkdir(parents=True, exist_ok=True)
+            self._write_video(run.ds, r, cam, vpath, run.fps, run.crf, run.bar)
+            rec.update(
+                {
+                    f"videos/{key}/chunk_index": chunk,
+                    f"videos/{key}/file_index": file,
+                    f"videos/{key}/from_timestamp": 0.0,
+                    f"videos/{key}/to_timestamp": n / run.fps,
+                }
+            )
+        for feat, st in _episode_stats(run.ds, r, new_id, index).items():
+            for stat, value in st.items():
+                rec[f"stats/{feat}/{stat}"] = value
+        rec["meta/episodes/chunk_index"], rec["meta/episodes/file_index"] = 0, 0
+        return rec
+
+    def _write_meta(self, run: _Run, first: dict, rows: list[dict], ep_records: list[dict], frames: int) -> None:
+        """meta/episodes, meta/tasks.parquet, meta/stats.json and meta/info.json."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        out = run.out
         path = out / "meta/episodes/chunk-000/file-000.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(ep_records), path)
-        self._write_tasks(out, tasks)
-        stats = lerobot_stats(ds, rows, camera_keys={c: camera_key(c) for c in first["cameras"]})
+        self._write_tasks(out, run.tasks)
+        stats = lerobot_stats(run.ds, rows, camera_keys={c: camera_key(c) for c in first["cameras"]})
         (out / "meta/stats.json").write_text(json.dumps(stats, indent=1))
         info = {
             "codebase_version": "v3.0",
             "robot_type": first["robot_type"] or None,
             "total_episodes": len(rows),
-            "total_frames": index,
-            "total_tasks": len(tasks),
+            "total_frames": frames,
+            "total_tasks": len(run.tasks),
             "chunks_size": CHUNK_SIZE,
             "data_files_size_in_mb": 100,
             "video_files_size_in_mb": 500,
-            "fps": fps,
+            "fps": run.fps,
             "splits": {"train": f"0:{len(rows)}"},
             "data_path": DATA_PATH,
             "video_path": VIDEO_PATH,
-            "features": features,
-            "datasets4d": {"dataset": ds.uri, "commit": ds.version, "episodes": [r["episode"] for r in rows]},
+            "features": run.features,
+            "datasets4d": {"dataset": run.ds.uri, "commit": run.ds.version, "episodes": [r["episode"] for r in rows]},
         }
         (out / "meta/info.json").write_text(json.dumps(info, indent=4))
-        return {"frames": index, "tasks": len(tasks), "features": list(features)}
 
     def _episode_table(self, ds: Dataset, r: dict, new_id: int, index: int, task_index: int, features: dict, fps: int):
         import pyarrow as pa
@@ -220,9 +241,9 @@ class LeRobotExporter:
         df.to_parquet(out / "meta/tasks.parquet")
 
 
-def _bar(progress: bool, total: int):
-    if not progress:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="export lerobot", unit="frame", leave=False)
+def _episode_stats(ds: Dataset, r: dict, new_id: int, index: int) -> dict[str, dict[str, list]]:
+    """The episode's statistics in LeRobot's layout, its index features renumbered as exported."""
+    st = lerobot_stats(ds, [r], camera_keys={c: camera_key(c) for c in r["cameras"]})
+    st["episode_index"] = {k: ([float(new_id)] if k != "count" else v) for k, v in st["episode_index"].items()}
+    st["index"] = {k: ([x + index for x in v] if k not in ("count", "std") else v) for k, v in st["index"].items()}
+    return st

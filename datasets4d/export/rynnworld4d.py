@@ -27,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from datasets4d.analysis.stats import compute_stats, load_episodes
 from datasets4d.core.dataset import Dataset
 from datasets4d.errors import D4DError
-from datasets4d.export import ExportError
+from datasets4d.export.base import Exporter, find_annotation, progress_bar
 from datasets4d.export.video import Mp4Writer
-from datasets4d.summaries.stats import compute_stats, load_episodes
-from datasets4d.summaries.summary import annotation_kind, caption_text
+from datasets4d.summaries.annotation import annotation_kind, caption_text
 from datasets4d.util.colorize import DEPTH_MAX_M, depth_to_u8, flow_to_rgb
 
 WIDTH, HEIGHT = 640, 480
@@ -83,20 +83,14 @@ def crop_flow(flow: np.ndarray, t: dict[str, Any]) -> np.ndarray:
     return f * np.array(t["scale"], np.float32)
 
 
-def _find(ds: Dataset, kind: str, name: str | None) -> str | None:
-    names = [n for n, e in ds.annotations().items() if (e.get("kind") or annotation_kind(n)) == kind]
-    if name is not None:
-        if name not in names:
-            raise ExportError(f"{ds.uri}: no {kind} annotation {name!r} (has: {', '.join(names) or 'none'})")
-        return name
-    return names[0] if names else None
-
-
 def clip_name(episode: int, camera: str) -> str:
+    """The name of an (episode, camera) clip: its video files' stem."""
     return f"e{episode:06d}-{re.sub(r'[^A-Za-z0-9_-]', '_', camera)}"
 
 
-class RynnWorld4DExporter:
+class RynnWorld4DExporter(Exporter):
+    """RynnWorld-4D: per (episode, camera) clip, 640x480 RGB, depth and flow videos; captions and metadata."""
+
     name = "rynnworld4d"
     description = "RynnWorld-4D layout: 640x480 RGB, 8-bit depth [0,5] m and colour-coded flow videos, captions.json"
 
@@ -112,122 +106,144 @@ class RynnWorld4DExporter:
         progress: bool = True,
         **_: Any,
     ) -> dict:
-        flow_name = _find(ds, "flow", flow)
-        depth_name = _find(ds, "depth", depth)
-        caption_name = _find(ds, "caption", None)
-        if flow_max is None and flow_name:
-            wanted = {r["episode"] for r in episodes}
-            rows = [r for r in load_episodes(ds) if r["episode"] in wanted]
-            q99 = (compute_stats(ds, episodes=rows)["flow"].get(flow_name) or {}).get("q99")
-            flow_max = float(q99) if q99 else None
+        """Write one clip per (episode, camera), captions.json and metadata.json; returns clip counts."""
+        names = {
+            "flow": find_annotation(ds, "flow", flow),
+            "depth": find_annotation(ds, "depth", depth),
+            "caption": find_annotation(ds, "caption", None),
+        }
+        if flow_max is None and names["flow"]:
+            flow_max = _flow_q99(ds, episodes, names["flow"])
         for sub in ("videos", "depth", "flow"):
             (out / sub).mkdir()
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(
-                total=sum(r["num_frames"] * len(r["cameras"]) for r in episodes),
-                desc="export rynnworld4d",
-                unit="frame",
-                leave=False,
-            )
+        bar = progress_bar(progress, episodes, "rynnworld4d")
         clips, captions = [], []
         try:
             for r in episodes:
                 for cam in r["cameras"]:
-                    clip, cap = self._clip(ds, r, cam, out, flow_name, depth_name, caption_name, crf, flow_max, bar)
+                    clip, cap = _Clip(ds, r, cam, names, flow_max).write(out, crf, bar)
                     clips.append(clip)
                     captions.append(cap)
         finally:
             if bar is not None:
                 bar.close()
         (out / "captions.json").write_text(json.dumps(captions, indent=1))
-        meta = {
-            "format": "rynnworld4d",
-            "dataset": ds.uri,
-            "commit": ds.version,
-            "resolution": [WIDTH, HEIGHT],
-            "depth": {"encoding": "8-bit luma, linear", "range_m": [0.0, DEPTH_MAX_M], "invalid": 0, "source": None},
-            "flow": {
-                "encoding": "Middlebury colour wheel",
-                "annotation": flow_name,
-                "max_px_at_original_size": flow_max,
-            },
-            "crop": "resize by max(640/W, 480/H) then centre-crop 640x480; depth/flow nearest, flow vectors scaled",
-            "clips": clips,
-        }
-        (out / "metadata.json").write_text(json.dumps(meta, indent=1))
+        (out / "metadata.json").write_text(json.dumps(_metadata(ds, names["flow"], flow_max, clips), indent=1))
         return {
             "clips": len(clips),
             "with_depth": sum(c["depth"] is not None for c in clips),
             "with_flow": sum(c["flow"] is not None for c in clips),
         }
 
-    def _clip(self, ds: Dataset, r: dict, cam: str, out: Path, flow_name, depth_name, caption_name, crf, flow_max, bar):
-        e, n = r["episode"], r["num_frames"]
-        i = r["cameras"].index(cam)
-        t = crop_transform(r["widths"][i], r["heights"][i])
-        name = clip_name(e, cam)
-        depth_col = "depth" if r["has_depth"] else _column(ds, depth_name, e, cam)
-        flow_col = _column(ds, flow_name, e, cam)
-        cap_col = _column(ds, caption_name, e, cam)
-        writers = {"videos": Mp4Writer(str(out / "videos" / f"{name}.mp4"), WIDTH, HEIGHT, r["fps"], crf=crf)}
-        if depth_col:
-            writers["depth"] = Mp4Writer(str(out / "depth" / f"{name}.mp4"), WIDTH, HEIGHT, r["fps"], crf=min(crf, 10))
-        if flow_col:
-            writers["flow"] = Mp4Writer(str(out / "flow" / f"{name}.mp4"), WIDTH, HEIGHT, r["fps"], crf=crf)
-        scaled_max = flow_max * max(t["scale"]) if flow_max else None
-        segments: list[dict] = []
-        k0 = None
+
+def _flow_q99(ds: Dataset, episodes: list[dict], flow_name: str) -> float | None:
+    """The 99th-percentile flow magnitude of the exported episodes (the colour scale), from the summaries."""
+    wanted = {r["episode"] for r in episodes}
+    rows = [r for r in load_episodes(ds) if r["episode"] in wanted]
+    q99 = (compute_stats(ds, episodes=rows)["flow"].get(flow_name) or {}).get("q99")
+    return float(q99) if q99 else None
+
+
+def _metadata(ds: Dataset, flow_name: str | None, flow_max: float | None, clips: list[dict]) -> dict[str, Any]:
+    """metadata.json: layout, depth range, flow scale and every clip's record."""
+    return {
+        "format": "rynnworld4d",
+        "dataset": ds.uri,
+        "commit": ds.version,
+        "resolution": [WIDTH, HEIGHT],
+        "depth": {"encoding": "8-bit luma, linear", "range_m": [0.0, DEPTH_MAX_M], "invalid": 0, "source": None},
+        "flow": {
+            "encoding": "Middlebury colour wheel",
+            "annotation": flow_name,
+            "max_px_at_original_size": flow_max,
+        },
+        "crop": "resize by max(640/W, 480/H) then centre-crop 640x480; depth/flow nearest, flow vectors scaled",
+        "clips": clips,
+    }
+
+
+class _Clip:
+    """One (episode, camera) clip: where its layers come from, its crop, and its caption segments."""
+
+    def __init__(self, ds: Dataset, r: dict, cam: str, names: dict[str, str | None], flow_max: float | None) -> None:
+        self.ds, self.r, self.cam = ds, r, cam
+        e = r["episode"]
+        self.i = r["cameras"].index(cam)
+        self.t = crop_transform(r["widths"][self.i], r["heights"][self.i])
+        self.name = clip_name(e, cam)
+        self.depth_col = "depth" if r["has_depth"] else _column(ds, names["depth"], e, cam)
+        self.flow_col = _column(ds, names["flow"], e, cam)
+        self.cap_col = _column(ds, names["caption"], e, cam)
+        self.scaled_max = flow_max * max(self.t["scale"]) if flow_max else None
+        self.segments: list[dict] = []
+        self.k0: list | None = None
+
+    def write(self, out: Path, crf: int, bar) -> tuple[dict, dict]:
+        """Write the clip's videos; returns its metadata.json and captions.json records."""
+        fps, name = self.r["fps"], self.name
+        writers = {"videos": Mp4Writer(str(out / "videos" / f"{name}.mp4"), WIDTH, HEIGHT, fps, crf=crf)}
+        if self.depth_col:
+            writers["depth"] = Mp4Writer(str(out / "depth" / f"{name}.mp4"), WIDTH, HEIGHT, fps, crf=min(crf, 10))
+        if self.flow_col:
+            writers["flow"] = Mp4Writer(str(out / "flow" / f"{name}.mp4"), WIDTH, HEIGHT, fps, crf=crf)
         try:
+            n = self.r["num_frames"]
             for start in range(0, n, READ):
                 length = min(READ, n - start)
-                cols = ["rgb", "intrinsics"] + [c for c in (depth_col, flow_col) if c]
-                win = ds.read_window(e, cam, start, length, cols)
-                texts = _captions(ds, e, cam, start, length, cap_col)
-                if k0 is None and np.all(np.isfinite(win["intrinsics"][0])):
-                    k0 = crop_intrinsics(win["intrinsics"][0], t).tolist()
-                for j in range(length):
-                    writers["videos"].add(apply_crop(win["rgb"][j], t))
-                    if depth_col:
-                        writers["depth"].add_luma(depth_to_u8(apply_crop(win[depth_col][j], t, nearest=True)))
-                    if flow_col:
-                        writers["flow"].add(flow_to_rgb(crop_flow(win[flow_col][j], t), scaled_max))
-                    text = texts[j] if texts else None
-                    if text and (not segments or segments[-1]["text"] != text):
-                        segments.append({"text": text, "start": start + j, "end": start + j})
-                    elif text:
-                        segments[-1]["end"] = start + j
+                self._write_window(writers, start, length)
                 if bar is not None:
                     bar.update(length)
         finally:
             for w in writers.values():
                 w.close()
+        return self._records()
+
+    def _write_window(self, writers: dict[str, Mp4Writer], start: int, length: int) -> None:
+        """Crop and write frames start .. start + length; extend the caption segments."""
+        e, t = self.r["episode"], self.t
+        cols = ["rgb", "intrinsics"] + [c for c in (self.depth_col, self.flow_col) if c]
+        win = self.ds.read_window(e, self.cam, start, length, cols)
+        texts = _captions(self.ds, e, self.cam, start, length, self.cap_col)
+        if self.k0 is None and np.all(np.isfinite(win["intrinsics"][0])):
+            self.k0 = crop_intrinsics(win["intrinsics"][0], t).tolist()
+        for j in range(length):
+            writers["videos"].add(apply_crop(win["rgb"][j], t))
+            if self.depth_col:
+                writers["depth"].add_luma(depth_to_u8(apply_crop(win[self.depth_col][j], t, nearest=True)))
+            if self.flow_col:
+                writers["flow"].add(flow_to_rgb(crop_flow(win[self.flow_col][j], t), self.scaled_max))
+            text = texts[j] if texts else None
+            if text and (not self.segments or self.segments[-1]["text"] != text):
+                self.segments.append({"text": text, "start": start + j, "end": start + j})
+            elif text:
+                self.segments[-1]["end"] = start + j
+
+    def _records(self) -> tuple[dict, dict]:
+        r, name, i = self.r, self.name, self.i
         clip = {
             "clip": name,
-            "episode": e,
-            "camera": cam,
-            "frames": n,
+            "episode": r["episode"],
+            "camera": self.cam,
+            "frames": r["num_frames"],
             "fps": r["fps"],
             "source_size": [r["widths"][i], r["heights"][i]],
-            "crop": t,
-            "intrinsics": k0,
-            "depth": depth_col,
-            "flow": flow_col,
-            "flow_max_px": scaled_max,
+            "crop": self.t,
+            "intrinsics": self.k0,
+            "depth": self.depth_col,
+            "flow": self.flow_col,
+            "flow_max_px": self.scaled_max,
         }
         cap = {
             "clip": name,
             "video": f"videos/{name}.mp4",
-            "depth": f"depth/{name}.mp4" if depth_col else None,
-            "flow": f"flow/{name}.mp4" if flow_col else None,
-            "episode": e,
-            "camera": cam,
-            "frames": n,
+            "depth": f"depth/{name}.mp4" if self.depth_col else None,
+            "flow": f"flow/{name}.mp4" if self.flow_col else None,
+            "episode": r["episode"],
+            "camera": self.cam,
+            "frames": r["num_frames"],
             "fps": r["fps"],
-            "caption": segments[0]["text"] if segments else (r["task"] or ""),
-            "segments": segments,
+            "caption": self.segments[0]["text"] if self.segments else (r["task"] or ""),
+            "segments": self.segments,
             "task": r["task"],
             "source": r["source"],
         }

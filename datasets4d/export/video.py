@@ -24,6 +24,7 @@ class Mp4Writer:
         self.count = 0
 
     def add(self, rgb: np.ndarray) -> None:
+        """Write an RGB frame (HxWx3 uint8; padded to even size)."""
         import av
 
         img = np.ascontiguousarray(rgb[..., :3], dtype=np.uint8)
@@ -57,6 +58,7 @@ class Mp4Writer:
             self.container.mux(pkt)
 
     def close(self) -> None:
+        """Flush the encoder and close the file."""
         for pkt in self.stream.encode():
             self.container.mux(pkt)
         self.container.close()

@@ -29,8 +29,7 @@ import numpy as np
 
 from datasets4d.codecs import from_spec
 from datasets4d.core.dataset import Dataset
-from datasets4d.export import ExportError
-from datasets4d.summaries.summary import annotation_kind
+from datasets4d.export.base import Exporter, ExportError, find_annotation, progress_bar
 
 READ = 32
 
@@ -38,15 +37,6 @@ READ = 32
 def sample_key(episode: int, camera: str, frame: int) -> str:
     """The WebDataset key of a sample (camera names sanitised: no dots or slashes)."""
     return f"e{episode:06d}-{re.sub(r'[^A-Za-z0-9_-]', '_', camera)}-f{frame:06d}"
-
-
-def _flow_annotation(ds: Dataset, name: str | None) -> str | None:
-    flows = [n for n, e in ds.annotations().items() if (e.get("kind") or annotation_kind(n)) == "flow"]
-    if name is not None:
-        if name not in flows:
-            raise ExportError(f"{ds.uri}: no flow annotation {name!r} (has: {', '.join(flows) or 'none'})")
-        return name
-    return flows[0] if flows else None
 
 
 class _ShardWriter:
@@ -82,7 +72,9 @@ class _ShardWriter:
             self.tar = None
 
 
-class WebDatasetExporter:
+class WebDatasetExporter(Exporter):
+    """WebDataset: POSIX tar shards of per-frame samples, and shards.json."""
+
     name = "webdataset"
     description = "WebDataset tar shards: per-frame rgb.jpg, depth.png (mm), flow.png (KITTI), json metadata"
 
@@ -96,51 +88,17 @@ class WebDatasetExporter:
         progress: bool = True,
         **_: Any,
     ) -> dict:
+        """Write the samples of every (episode, camera, frame) into shards; returns sample and shard counts."""
         if shard_size < 1:
             raise ExportError("--shard-size must be at least 1")
-        flow_name = _flow_annotation(ds, flow)
-        jpeg, depth16, flow16 = (
-            from_spec({"codec": "jpeg", "quality": 95}),
-            from_spec({"codec": "depth16"}),
-            from_spec({"codec": "flow16"}),
-        )
+        flow_name = find_annotation(ds, "flow", flow)
         writer = _ShardWriter(out, shard_size)
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(
-                total=sum(r["num_frames"] * len(r["cameras"]) for r in episodes),
-                desc="export webdataset",
-                unit="frame",
-                leave=False,
-            )
+        bar = progress_bar(progress, episodes, "webdataset")
         samples = 0
         try:
             for r in episodes:
                 for cam in r["cameras"]:
-                    covered = flow_name is not None and (r["episode"], cam) in ds.annotation_index(flow_name)
-                    flow_col = f"{flow_name}/{next(iter(ds.annotations()[flow_name]['columns']))}" if covered else None
-                    for start in range(0, r["num_frames"], READ):
-                        length = min(READ, r["num_frames"] - start)
-                        cols = ["rgb", "intrinsics", "pose", "state", "action", "timestamp"] + (
-                            ["depth"] if r["has_depth"] else []
-                        )
-                        win = ds.read_window(r["episode"], cam, start, length, cols + ([flow_col] if flow_col else []))
-                        for i in range(length):
-                            t = start + i
-                            files = {"rgb.jpg": jpeg.encode(win["rgb"][i])}
-                            if r["has_depth"]:
-                                files["depth.png"] = depth16.encode(win["depth"][i])
-                            if flow_col:
-                                files["flow.png"] = flow16.encode(win[flow_col][i])
-                            files["json"] = json.dumps(
-                                _metadata(r, cam, t, win, i, flow_name if flow_col else None)
-                            ).encode()
-                            writer.add(sample_key(r["episode"], cam, t), files)
-                            samples += 1
-                        if bar is not None:
-                            bar.update(length)
+                    samples += _write_camera(ds, r, cam, flow_name, writer, bar)
         finally:
             writer.close()
             if bar is not None:
@@ -160,6 +118,33 @@ class WebDatasetExporter:
         }
         (out / "shards.json").write_text(json.dumps(index, indent=1))
         return {"samples": samples, "shards": len(writer.shards)}
+
+
+def _write_camera(ds: Dataset, r: dict, cam: str, flow_name: str | None, writer: _ShardWriter, bar) -> int:
+    """Add one sample per frame of an episode's camera; returns how many."""
+    jpeg, depth16, flow16 = (
+        from_spec({"codec": "jpeg", "quality": 95}),
+        from_spec({"codec": "depth16"}),
+        from_spec({"codec": "flow16"}),
+    )
+    covered = flow_name is not None and (r["episode"], cam) in ds.annotation_index(flow_name)
+    flow_col = f"{flow_name}/{next(iter(ds.annotations()[flow_name]['columns']))}" if covered else None
+    cols = ["rgb", "intrinsics", "pose", "state", "action", "timestamp"] + (["depth"] if r["has_depth"] else [])
+    for start in range(0, r["num_frames"], READ):
+        length = min(READ, r["num_frames"] - start)
+        win = ds.read_window(r["episode"], cam, start, length, cols + ([flow_col] if flow_col else []))
+        for i in range(length):
+            t = start + i
+            files = {"rgb.jpg": jpeg.encode(win["rgb"][i])}
+            if r["has_depth"]:
+                files["depth.png"] = depth16.encode(win["depth"][i])
+            if flow_col:
+                files["flow.png"] = flow16.encode(win[flow_col][i])
+            files["json"] = json.dumps(_metadata(r, cam, t, win, i, flow_name if flow_col else None)).encode()
+            writer.add(sample_key(r["episode"], cam, t), files)
+        if bar is not None:
+            bar.update(length)
+    return r["num_frames"]
 
 
 def _vec(a: np.ndarray) -> list | None:

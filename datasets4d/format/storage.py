@@ -163,7 +163,7 @@ def lock(uri: str, name: str, purpose: str, wait_s: float = 0.0) -> Iterator[Non
                 )
                 raise WriterBusy(
                     f"{uri}: {name} lock is held by {who}; wait for it to finish or retry with --wait SECONDS"
-                )
+                ) from None
             time.sleep(0.05)
     try:
         yield

@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import abc
 import hashlib
+import os
 import threading
 from concurrent.futures import Future
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any, Callable, ClassVar, Iterator
 
 from datasets4d.errors import UnknownScheme
 from datasets4d.format.records import EpisodeData
+from datasets4d.util.plugins import SOURCES, Plugins, check_loaded, load
 
-ENTRY_POINT_GROUP = "datasets4d.sources"
+ENTRY_POINT_GROUP = SOURCES
 
 
 @dataclass(frozen=True)
@@ -30,7 +32,7 @@ class Option:
     flag: bool = False
 
 
-class Source:
+class Source(abc.ABC):
     """Base class of source plugins.
 
     A plugin sets `kind`, implements `can_read` (for --kind auto) and `episodes`,
@@ -55,9 +57,9 @@ class Source:
         """Content checksum of the input, used to make re-ingesting a no-op."""
         return hashlib.sha256(self.uri.encode()).hexdigest()
 
+    @abc.abstractmethod
     def episodes(self) -> Iterator[EpisodeData]:
         """Yield the episodes of the input, each with a lazy frame iterator."""
-        raise NotImplementedError
 
 
 def in_background(fn: Any, *args: Any) -> Future:
@@ -74,32 +76,26 @@ def in_background(fn: Any, *args: Any) -> Future:
     return fut
 
 
-def load_sources() -> dict[str, type[Source]]:
+def load_sources() -> Plugins:
     """Installed source plugins by kind, from the ``datasets4d.sources`` entry points."""
-    found: dict[str, type[Source]] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        cls = ep.load()
-        found[getattr(cls, "kind", "") or ep.name] = cls
-    return found
+    return load(ENTRY_POINT_GROUP, Source, name_attr="kind")
 
 
 def resolve_source(uri: str, kind: str = "auto", **options: Any) -> Source:
     """The source object for a URI: by explicit kind, or the first plugin that recognises it."""
     sources = load_sources()
+    installed = ", ".join(sorted(sources))
     if kind != "auto":
         if kind not in sources:
-            raise UnknownScheme(f"unknown source kind {kind!r} (installed: {', '.join(sorted(sources))})")
+            check_loaded(sources, kind)
+            raise UnknownScheme(f"unknown source kind {kind!r} (installed: {installed})")
         return sources[kind](uri, **options)
     for cls in sources.values():
         if cls.can_read(uri):
             return cls(uri, **options)
     scheme = uri.split("://", 1)[0] + "://" if "://" in uri else None
     if scheme:
-        raise UnknownScheme(f"{uri}: no installed source reads {scheme} URIs (installed: {', '.join(sorted(sources))})")
-    import os
-
+        raise UnknownScheme(f"{uri}: no installed source reads {scheme} URIs (installed: {installed})")
     if not os.path.exists(uri):
         raise UnknownScheme(f"{uri}: no such file or directory")
-    raise UnknownScheme(
-        f"{uri}: no installed source recognises this input; pass --kind (installed: {', '.join(sorted(sources))})"
-    )
+    raise UnknownScheme(f"{uri}: no installed source recognises this input; pass --kind (installed: {installed})")

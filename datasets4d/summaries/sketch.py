@@ -50,14 +50,14 @@ def _count_dtype(top: int) -> str:
     return "<u1" if top < 2**8 else "<u2" if top < 2**16 else "<u4" if top < 2**32 else "<u8"
 
 
-def _encode_counts(counts: np.ndarray) -> str:
+def encode_counts(counts: np.ndarray) -> str:
     """Counts as base64(zlib(smallest unsigned little-endian type)): compact JSON, fast to decode."""
     dtype = _count_dtype(int(counts.max()) if counts.size else 0)
     return dtype[1:] + ":" + base64.b64encode(zlib.compress(counts.astype(dtype).tobytes(), 1)).decode()
 
 
-def _decode_counts(text: str, widen: bool = True) -> np.ndarray:
-    """Inverse of _encode_counts; widen=False keeps the stored (small) integer type, read-only."""
+def decode_counts(text: str, widen: bool = True) -> np.ndarray:
+    """Inverse of encode_counts; widen=False keeps the stored (small) integer type, read-only."""
     dtype, data = text.split(":", 1)
     counts = np.frombuffer(zlib.decompress(base64.b64decode(data)), dtype="<" + dtype)
     return counts.astype(np.int64) if widen else counts
@@ -238,24 +238,25 @@ class QuantileSketch:
     # ----- serialising -----------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able form (counts packed; see _encode_counts)."""
+        """JSON-able form (counts packed; see encode_counts)."""
         self._flush()
         out: dict[str, Any] = {"n": self.n}
         if self.n:
-            out.update(exp=self.exp, offset=self.offset, min=self.min, max=self.max, counts=_encode_counts(self.counts))
+            out.update(exp=self.exp, offset=self.offset, min=self.min, max=self.max, counts=encode_counts(self.counts))
         if self.nonfinite:
             out["nonfinite"] = self.nonfinite
         return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "QuantileSketch":
+        """Inverse of to_dict."""
         s = cls()
         s.n = int(d.get("n", 0))
         s.nonfinite = int(d.get("nonfinite", 0))
         if s.n:
             s.exp, s.offset = int(d["exp"]), int(d["offset"])
             s.min, s.max = float(d["min"]), float(d["max"])
-            s.counts = _decode_counts(d["counts"])
+            s.counts = decode_counts(d["counts"])
         return s
 
 
@@ -294,6 +295,7 @@ class VectorSketch:
             self.dims[d].merge(QuantileSketch.from_values(block[:, d]))
 
     def merge(self, other: "VectorSketch") -> "VectorSketch":
+        """Fold another vector sketch into this one, dimension by dimension (exact); returns self."""
         self._flush()
         other._flush()
         while len(self.dims) < len(other.dims):
@@ -308,6 +310,7 @@ class VectorSketch:
         return np.stack([s.quantile(qs) for s in self.dims], axis=1) if self.dims else np.zeros((len(qs), 0))
 
     def bin_widths(self) -> np.ndarray:
+        """Each dimension's bin width: the bound on its quantiles' error."""
         self._flush()
         return np.array([s.bin_width for s in self.dims])
 
@@ -326,7 +329,7 @@ class VectorSketch:
             "max": [d.max if d.n else None for d in self.dims],
             "nonfinite": [d.nonfinite for d in self.dims],
             "lengths": [len(c) for c in counts],
-            "counts": _encode_counts(allc),
+            "counts": encode_counts(allc),
         }
 
     @classmethod
@@ -336,7 +339,7 @@ class VectorSketch:
             return cls()
         if isinstance(packed, list):
             return cls(QuantileSketch.from_dict(d) for d in packed)
-        allc = _decode_counts(packed["counts"], widen=False)  # mostly merged next: no need to widen every count
+        allc = decode_counts(packed["counts"], widen=False)  # mostly merged next: no need to widen every count
         ends = np.cumsum(packed["lengths"])
         dims = []
         for i, end in enumerate(ends):

@@ -1,1 +1,1 @@
-"""The synthetic tabletop scenes: scene, ray caster and source."""
+"""The synthetic tabletop scenes: scene and scripted motion, textures, ray caster, renderer and source."""

@@ -13,7 +13,7 @@ from urllib.parse import parse_qs, urlparse
 from datasets4d.errors import SourceError
 from datasets4d.format.records import AnnotationSpec, EpisodeData, FrameData
 from datasets4d.sources.base import Source
-from datasets4d.sources.synthetic.tabletop import render_episode
+from datasets4d.sources.synthetic.render import render_episode
 
 CAMERA = "cam0"
 GT_SPECS = {
@@ -61,6 +61,7 @@ class SyntheticSource(Source):
 
     kind = "synthetic"
     description = "numpy-rendered tabletop scenes with exact depth, flow, scene flow and poses"
+    OPTIONS = ()  # every parameter is in the URI (parse_synthetic_uri)
 
     def __init__(self, uri: str, **options: Any) -> None:
         super().__init__(uri, **options)
@@ -68,12 +69,15 @@ class SyntheticSource(Source):
 
     @classmethod
     def can_read(cls, uri: str) -> bool:
+        """A synthetic:// URI."""
         return uri.startswith("synthetic://")
 
     def checksum(self) -> str:
+        """A checksum of the validated URI parameters (the same scenes render from the same parameters)."""
         return hashlib.sha256(repr(sorted(self.params.items())).encode()).hexdigest()
 
     def episodes(self) -> Iterator[EpisodeData]:
+        """The rendered episodes, with the requested ground-truth annotations."""
         p = self.params
         provenance = {"plugin": "synthetic", "model_id": "exact ground truth", "parameters": {"uri": self.uri}}
         specs = {name: AnnotationSpec(s.kind, s.columns, provenance) for name, s in (GT_SPECS[g] for g in p["gt"])}

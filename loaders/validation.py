@@ -1,0 +1,150 @@
+"""The construction-time checks of a clip request against the probed facts of a dataset.
+
+Everything a worker could fail on (episodes, cameras, modalities, annotation coverage,
+delta timestamps) is checked here, in the constructing process, with one error per problem
+that names what is missing and where.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from loaders.errors import LoaderError, ModalityError
+from loaders.reader import PLAIN
+
+KNOWN = ("rgb", "depth", "flow", "sceneflow", "intrinsics", "pose", "state", "action", "timestamp", "caption")
+
+
+def few(items: Sequence[Any], n: int = 5) -> str:
+    """The first `n` items, comma-separated, and how many more there are."""
+    return ", ".join(map(str, items[:n])) + (f" (+{len(items) - n} more)" if len(items) > n else "")
+
+
+def check_sizes(clip_len: int, frame_step: int, chunk: int) -> None:
+    """LoaderError unless clip_len >= 1, frame_step >= 1 and chunk >= 0."""
+    if clip_len < 1 or frame_step < 1 or chunk < 0:
+        raise LoaderError(f"need clip_len >= 1, frame_step >= 1 and chunk >= 0 (got {clip_len}, {frame_step}, {chunk})")
+
+
+def select_episodes(
+    uri: str, eps: list[dict], episodes: Sequence[int] | None, cameras: Sequence[str] | None
+) -> list[dict]:
+    """The episodes asked for (all by default); errors for absent episodes and cameras, or none at all."""
+    if episodes is not None:
+        wanted = set(int(e) for e in episodes)
+        missing = sorted(wanted - {e["episode"] for e in eps})
+        if missing:
+            raise LoaderError(f"{uri}: no episode(s) {few(missing)}")
+        eps = [e for e in eps if e["episode"] in wanted]
+    if not eps:
+        raise LoaderError(f"{uri}: the dataset has no episodes")
+    if cameras is not None:
+        present = {c for e in eps for c in e["cameras"]}
+        absent = [c for c in cameras if c not in present]
+        if absent:
+            raise ModalityError(f"{uri}: no camera {few(absent)} (cameras: {few(sorted(present))})")
+    return eps
+
+
+def frame_deltas(eps: list[dict], delta_timestamps: Mapping[str, Sequence[float]], chunk: int) -> dict[str, np.ndarray]:
+    """LeRobot-style delta_timestamps (seconds from the anchor frame) -> frame offsets per key."""
+    out: dict[str, np.ndarray] = {}
+    if delta_timestamps:
+        rates = sorted({float(e["fps"]) for e in eps})
+        if len(rates) != 1:
+            raise LoaderError(
+                f"delta_timestamps need one frame rate, the selected episodes have {rates}; select episodes"
+            )
+        fps = rates[0]
+        for key, dts in delta_timestamps.items():
+            if key not in KNOWN and "/" not in key or key in ("flow", "sceneflow", "caption"):
+                raise LoaderError(
+                    f"delta_timestamps key {key!r} is not a per-frame modality ({', '.join(PLAIN)}, rgb, ann/col)"
+                )
+            frames = np.asarray(dts, np.float64) * fps
+            off = np.rint(frames).astype(np.int64)
+            bad = np.abs(frames - off) > 1e-4 * fps
+            if bad.any() or len(off) == 0:
+                wrong = np.asarray(dts)[bad].tolist() or dts
+                raise LoaderError(f"delta_timestamps[{key!r}]: {wrong} are not multiples of 1/{fps:g} s")
+            out[key] = off
+    if chunk:
+        out["action_chunk"] = np.arange(chunk, dtype=np.int64)
+    return out
+
+
+class ModalityCheck:
+    """Whether the selected episodes hold every modality asked for (ModalityError naming what lacks)."""
+
+    def __init__(self, uri: str, facts: dict, eps: list[dict], cameras: Sequence[str]) -> None:
+        self.uri, self.facts, self.eps, self.cameras = uri, facts, eps, set(cameras)
+        self.anns = facts["annotations"]
+        self.names = few(sorted(self.anns)) or "none"
+
+    def run(self, mods: list[str], flow: str, caption: str, frame_step: int, clip_len: int) -> tuple[str, str] | None:
+        """Raise for anything asked that the episodes lack; returns the flow (annotation, column) to read."""
+        unknown = [m for m in mods if m not in KNOWN and "/" not in m]
+        if unknown:
+            raise ModalityError(
+                f"unknown modality {few(unknown)} (known: {', '.join(KNOWN)}, or an annotation column as NAME/COLUMN)"
+            )
+        if "depth" in mods or "sceneflow" in mods:
+            self._need("has_depth", "depth")
+        if "pose" in mods:
+            self._need("has_pose", "pose")
+        for vec in ("state", "action"):
+            if vec in mods:
+                self._need(f"{vec}_dim", vec)
+                dims = sorted({e[f"{vec}_dim"] for e in self.eps})
+                if len(dims) > 1:
+                    raise ModalityError(f"{self.uri}: {vec} has different lengths {dims} across the selected episodes")
+        flow_ann = None
+        if "flow" in mods or "sceneflow" in mods:
+            flow_ann = self._flow(flow, frame_step, clip_len)
+        if "sceneflow" in mods and self.facts["no_intrinsics"]:
+            raise ModalityError(
+                f"{self.uri}: sceneflow needs intrinsics, episode(s) {few(self.facts['no_intrinsics'])} have none"
+            )
+        self._annotations(mods, caption)
+        return flow_ann
+
+    def _need(self, flag: str, what: str) -> None:
+        lacking = [e["episode"] for e in self.eps if not e[flag]]
+        if lacking:
+            raise ModalityError(
+                f"{self.uri}: {what} asked for, but episode(s) {few(lacking)} have none (select episodes or drop it)"
+            )
+
+    def _flow(self, flow: str, frame_step: int, clip_len: int) -> tuple[str, str]:
+        if frame_step != 1 or clip_len < 2:
+            raise LoaderError("flow / sceneflow need frame_step == 1 and clip_len >= 2 (stored flow is frame t -> t+1)")
+        name = self.facts["flow"]
+        if name is None:
+            what = "no flow annotation" if flow == "auto" else f"no flow annotation {flow!r}"
+            raise ModalityError(f"{self.uri}: flow asked for, but the dataset has {what} (annotations: {self.names})")
+        cols = list(self.anns[name]["columns"])
+        self._coverage(name)
+        return name, "flow" if "flow" in cols else cols[0]
+
+    def _annotations(self, mods: list[str], caption: str) -> None:
+        for m in mods:
+            if "/" in m:
+                ann, col = m.split("/", 1)
+                if ann not in self.anns or col not in self.anns[ann]["columns"]:
+                    raise ModalityError(f"{self.uri}: no annotation column {m!r} (annotations: {self.names})")
+                self._coverage(ann)
+        if "caption" in mods and caption != "task":
+            if caption not in self.anns:
+                raise ModalityError(
+                    f"{self.uri}: caption annotation {caption!r} not found (use caption='task' or one of {self.names})"
+                )
+            self._coverage(caption)
+
+    def _coverage(self, ann: str) -> None:
+        where = {(int(e), c): int(n) for e, c, n in self.facts["coverage"].get(ann, [])}
+        pairs = [(e, c) for e in self.eps for c in e["cameras"] if c in self.cameras]
+        bad = [f"{e['episode']}/{c}" for e, c in pairs if where.get((e["episode"], c), 0) < e["num_frames"]]
+        if bad:
+            raise ModalityError(f"{self.uri}: annotation {ann!r} does not cover episode/camera {few(bad)}")
