@@ -22,6 +22,7 @@ import os
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -65,13 +66,14 @@ def timed(fn, repeat: int = 3):
 
 
 def bench_flow() -> dict:
+    """AEPE and speed of each DIS preset and Farneback on RubberWhale, and the preset to make the default."""
     d = DATA / "flow" / "middlebury_rubberwhale"
     a, b = (cv2.cvtColor(cv2.imread(str(d / f"frame{i}.png")), cv2.COLOR_BGR2RGB) for i in (10, 11))
     gt = read_flo(d / "flow10.flo")
     rows = {}
     for preset in DIS_PRESETS:
         ann = DisFlow(preset=preset)
-        fw, ms = timed(lambda: ann.estimate(a, b))
+        fw, ms = timed(partial(ann.estimate, a, b))
         out = ann.flow_pair(a, b)
         rows[f"flow.dis preset={preset}"] = {
             "aepe_px": aepe(fw, gt)[0],
@@ -97,6 +99,7 @@ def bench_flow() -> dict:
 
 
 def bench_stereo() -> dict:
+    """Depth metrics, bad-2px and speed of SGBM stereo on Motorcycle at two disparity ranges."""
     d = DATA / "stereo" / "middlebury2014_motorcycle"
     left, right = (
         cv2.cvtColor(cv2.imread(str(d / f"motorcycle_{s}.png")), cv2.COLOR_BGR2RGB) for s in ("left", "right")
@@ -106,7 +109,7 @@ def bench_stereo() -> dict:
     gt = np.where(np.isfinite(disp_gt), baseline * f / (disp_gt + doffs), np.nan)
     rows = {}
     for nd in (StereoDepth.params["num_disparities"], 272):
-        disp, ms = timed(lambda: sgbm_disparity(left, right, num_disparities=nd), 2)
+        disp, ms = timed(partial(sgbm_disparity, left, right, num_disparities=nd), 2)
         m = depth_metrics(disparity_to_depth(disp, f, baseline, doffs), gt)
         ok = np.isfinite(disp) & np.isfinite(disp_gt)
         m["bad2px"] = float(np.mean(np.abs(disp[ok] - disp_gt[ok]) > 2))
@@ -119,6 +122,7 @@ def bench_stereo() -> dict:
 
 
 def bench_synthetic(tmp: str, size: str, episodes: int, frames: int) -> dict:
+    """Scene flow EPE3D, dynamic-mask IoU and KISS-ICP pose error against a synthetic dataset's exact ground truth."""
     path = os.path.join(tmp, "synthetic")
     d4d.ingest(
         [f"synthetic://tabletop?episodes={episodes}&frames={frames}&seed=7&size={size}&gt=flow,sceneflow,mask"],
@@ -168,6 +172,7 @@ def bench_synthetic(tmp: str, size: str, episodes: int, frames: int) -> dict:
 
 
 def bench_slambook(tmp: str) -> dict:
+    """KISS-ICP relative pose error on slambook2's 5 RGB-D frames, per RGB codec and first guess."""
     out = {}
     for codec in ("png", "h264"):
         path = os.path.join(tmp, f"slambook-{codec}")
@@ -234,7 +239,10 @@ def bench_throughput(tmp: str, frames: int) -> dict:
 
 
 def _stereo_dataset(src: str, dst: str) -> None:
-    """A 2-camera copy of the 480p synthetic episode: the right view is the left shifted by 8 px (a fronto-parallel pair)."""
+    """A 2-camera copy of the 480p synthetic episode: the right view is the left shifted by 8 px.
+
+    The two views make a fronto-parallel stereo pair.
+    """
     ds = d4d.open_dataset(src)
     n = ds.episode_info(0).num_frames
     win = ds.read_window(0, "cam0", 0, n, ["rgb", "intrinsics"])
@@ -265,6 +273,7 @@ def _stereo_dataset(src: str, dst: str) -> None:
 
 
 def report(res: dict) -> str:
+    """The results as markdown tables."""
     lines = ["| measurement | data | result |", "|---|---|---|"]
     f = res["flow"]
     for k, v in f["rows"].items():
@@ -304,8 +313,8 @@ def report(res: dict) -> str:
         )
     for k, v in res["slambook"].items():
         lines.append(
-            f"| pose.kissicp {k} | slambook2 5 RGB-D frames | RPE {v['rpe_trans_cm']:.2f} cm / {v['rpe_rot_deg']:.2f} deg "
-            f"(GT step {v['gt_step_cm']:.1f} cm) |"
+            f"| pose.kissicp {k} | slambook2 5 RGB-D frames | RPE {v['rpe_trans_cm']:.2f} cm / "
+            f"{v['rpe_rot_deg']:.2f} deg (GT step {v['gt_step_cm']:.1f} cm) |"
         )
     if "throughput" in res:
         lines += ["", "| annotator (640x480, 1 worker, engine end to end) | frames/s |", "|---|---|"]
@@ -326,6 +335,7 @@ def report(res: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run every benchmark step and print the report."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=6, help="frames of the 480p throughput episode")
     p.add_argument("--synthetic-size", default="320x240")

@@ -49,15 +49,18 @@ def load_frames(path: Path, size=(640, 480)) -> list[np.ndarray]:
 
 
 def split(frames: list[np.ndarray], episodes: int) -> list[list[np.ndarray]]:
+    """The frames cut into `episodes` episodes of equal length (the remainder is dropped)."""
     n = len(frames) // episodes
     return [frames[i * n : (i + 1) * n] for i in range(episodes)]
 
 
 def dir_bytes(path: Path) -> int:
+    """Total size in bytes of the files under `path`."""
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
 def random_windows(eps: list[list[np.ndarray]], count: int, seed: int = 0) -> list[tuple[int, int]]:
+    """`count` random (episode, first frame) windows of WINDOW frames, the same for every layout."""
     rng = random.Random(seed)
     out = []
     for _ in range(count):
@@ -67,6 +70,7 @@ def random_windows(eps: list[list[np.ndarray]], count: int, seed: int = 0) -> li
 
 
 def bench_d4d(root: Path, eps, windows, spec: dict) -> dict:
+    """Write the episodes as a datasets4d dataset with RGB codec `spec`; write time, bytes and window read time."""
     path = root / f"d4d_{spec['codec']}"
     ds = d4d.create_dataset(str(path), columns={"rgb": spec})
     t0 = time.perf_counter()
@@ -93,6 +97,7 @@ def bench_d4d(root: Path, eps, windows, spec: dict) -> dict:
 
 
 def bench_png_folder(root: Path, eps, windows) -> dict:
+    """Write the episodes as one PNG file per frame; write time, bytes and window read time."""
     path = root / "png_folder"
     t0 = time.perf_counter()
     for i, frames in enumerate(eps):
@@ -107,6 +112,7 @@ def bench_png_folder(root: Path, eps, windows) -> dict:
 
 
 def bench_parquet(root: Path, eps, windows, ext: str, params: list[int]) -> dict:
+    """Write the episodes as Parquet (row groups of 64) of `ext`-encoded frames; write time, bytes, read time."""
     path = root / f"parquet_{ext}.parquet"
     t0 = time.perf_counter()
     rows = {"episode": [], "frame": [], "rgb": []}
@@ -131,6 +137,7 @@ def bench_parquet(root: Path, eps, windows, ext: str, params: list[int]) -> dict
 
 
 def main() -> int:
+    """Time every layout on the same frames and windows and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--windows", type=int, default=200)
     ap.add_argument("--episodes", type=int, default=4)
@@ -175,7 +182,8 @@ def main() -> int:
             }
         )
         print(
-            f"{name:<18}{r['write_fps']:>10.0f}{r['kb_per_frame']:>10.1f}{ms:>11.2f}{png_ms / ms:>14.1f}x{pq_ms / ms:>15.1f}x"
+            f"{name:<18}{r['write_fps']:>10.0f}{r['kb_per_frame']:>10.1f}{ms:>11.2f}"
+            f"{png_ms / ms:>14.1f}x{pq_ms / ms:>15.1f}x"
         )
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=1))

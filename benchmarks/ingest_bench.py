@@ -22,7 +22,8 @@ encode, Lance writes, commit), the ratio of the two, and the writer's JPEG encod
 thread. Each task runs once per round, interleaved; fps is the best round (the machine
 may be shared), CPU the median CPU time (all threads) per frame.
 
-Usage: python benchmarks/ingest_bench.py [--loops 2] [--sizes 480p,720p] [--kinds video,images,lerobot,rosbag,mcap,rosbag-jpeg]
+Usage: python benchmarks/ingest_bench.py [--loops 2] [--sizes 480p,720p]
+       [--kinds video,images,lerobot,rosbag,mcap,rosbag-jpeg] [--rounds 3] [--no-prefetch]
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ JPEG = {"rgb": {"codec": "jpeg", "quality": 90}}
 
 
 def source_frames(size: tuple[int, int], loops: int) -> list[np.ndarray]:
+    """The sample video's frames resized to `size`, played forward then backward `loops` times."""
     with av.open(str(VIDEO)) as c:
         frames = [
             cv2.resize(f.to_ndarray(format="rgb24"), size, interpolation=cv2.INTER_AREA) for f in c.decode(video=0)
@@ -63,6 +65,7 @@ def source_frames(size: tuple[int, int], loops: int) -> list[np.ndarray]:
 
 
 def write_mp4(path: Path, frames: list[np.ndarray]) -> None:
+    """Write the frames as an H.264 mp4 (libx264 crf 20, preset fast, 30 fps)."""
     with av.open(str(path), "w") as c:
         s = c.add_stream("libx264", rate=30, options={"crf": "20", "preset": "fast"})
         s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
@@ -74,14 +77,15 @@ def write_mp4(path: Path, frames: list[np.ndarray]) -> None:
 
 
 def write_jpegs(folder: Path, frames: list[np.ndarray]) -> None:
+    """Write the frames as frame_%010d.jpg files (JPEG q95) into a new folder."""
     folder.mkdir()
     for i, f in enumerate(frames):
-        cv2.imwrite(
-            str(folder / f"frame_{i + 1:010d}.jpg"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95]
-        )
+        bgr = cv2.cvtColor(f, cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(folder / f"frame_{i + 1:010d}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
 
 
 def write_lerobot(root: Path, frames: list[np.ndarray], episodes: int = 4) -> None:
+    """Write the frames as a LeRobot v3.0 dataset with the real lerobot library (one camera, 6-D state/action)."""
     from datasets4d.util.compat import import_lerobot_dataset
 
     LeRobotDataset = import_lerobot_dataset()
@@ -135,10 +139,8 @@ def write_ros2_bag(
             t = t0 + i * period
             wr.write(info, t, mb.serialize(mb.camera_info(K, w, h, t, "camera_optical_frame")))
             if compressed:
-                jpeg = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[
-                    1
-                ].tobytes()
-                msg = mb.compressed_image("jpeg", jpeg, t, "camera_optical_frame")
+                _, jpeg = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+                msg = mb.compressed_image("jpeg", jpeg.tobytes(), t, "camera_optical_frame")
             else:
                 msg = mb.image(f, "rgb8", t, "camera_optical_frame")
             wr.write(img, t, mb.serialize(msg))
@@ -174,10 +176,12 @@ class Timing:
 
     @property
     def fps(self) -> float:
+        """Frames per second of the best round."""
         return self.frames / min(self.walls)
 
     @property
     def cpu_ms(self) -> float:
+        """Median CPU milliseconds (all threads) per frame."""
         return 1e3 * float(np.median(self.cpus)) / self.frames
 
 
@@ -195,6 +199,7 @@ def run_rounds(tasks: dict[str, tuple[int, Callable[[], object]]], rounds: int) 
 
 
 def pyav_decode(paths: list[Path], rgb: bool) -> int:
+    """Decode every frame of the videos with PyAV (threaded), to RGB arrays when `rgb`; returns the frame count."""
     n = 0
     for p in paths:
         with av.open(str(p)) as c:
@@ -208,6 +213,7 @@ def pyav_decode(paths: list[Path], rgb: bool) -> int:
 
 
 def imread_all(folder: Path) -> int:
+    """Read every JPEG of the folder with OpenCV on one thread; returns the file count."""
     files = sorted(folder.glob("*.jpg"))
     for f in files:
         cv2.imread(str(f), cv2.IMREAD_COLOR_RGB)
@@ -215,12 +221,14 @@ def imread_all(folder: Path) -> int:
 
 
 def jpeg_encode(frames: list[np.ndarray]) -> None:
+    """Encode every frame with the writer's RGB codec (JPEG q90)."""
     codec = from_spec(JPEG["rgb"])
     for f in frames:
         codec.encode(f)
 
 
 def ingest_once(uri: str, work: Path, **options) -> int:
+    """Ingest `uri` into a fresh dataset under `work`; returns the frames written."""
     out = work / "ds"
     shutil.rmtree(out, ignore_errors=True)
     res = d4d.ingest([uri], str(out), columns=JPEG, progress=False, **options)
@@ -229,7 +237,113 @@ def ingest_once(uri: str, work: Path, **options) -> int:
     return res.frames
 
 
-def main() -> int:
+BAGS = (  # kind, table label, what each frame message is
+    ("rosbag", "ROS 2 bag (sqlite3)", "rgb8 Image"),
+    ("mcap", "ROS 2 bag (mcap)", "rgb8 Image"),
+    ("rosbag-jpeg", "ROS 2 bag, JPEG", "CompressedImage q95"),
+)
+Tasks = dict[str, tuple[int, Callable[[], object]]]
+
+
+def video_tasks(work: Path, frames: list[np.ndarray], no_prefetch: bool) -> Tasks:
+    """Write the H.264 mp4 input; its decode, checksum and ingest tasks."""
+    n, mp4 = len(frames), work / "input.mp4"
+    write_mp4(mp4, frames)
+    tasks: Tasks = {
+        "video/yuv": (n, lambda: pyav_decode([mp4], rgb=False)),
+        "video/rgb": (n, lambda: pyav_decode([mp4], rgb=True)),
+        "video/sha": (n, lambda: file_sha256(mp4)),
+        "video/ingest": (n, lambda: ingest_once(str(mp4), work)),
+    }
+    if no_prefetch:
+        tasks["video/ingest0"] = (n, lambda: ingest_once(str(mp4), work, prefetch=0))
+    return tasks
+
+
+def images_tasks(work: Path, frames: list[np.ndarray]) -> Tasks:
+    """Write the JPEG folder input; its decode and ingest tasks."""
+    n, folder = len(frames), work / "frames"
+    write_jpegs(folder, frames)
+    return {
+        "images/rgb": (n, lambda: imread_all(folder)),
+        "images/ingest": (n, lambda: ingest_once(str(folder), work)),
+    }
+
+
+def lerobot_tasks(work: Path, frames: list[np.ndarray]) -> Tasks:
+    """Write the LeRobot v3.0 input; its decode and ingest tasks (none when lerobot is not installed)."""
+    n, root = len(frames), work / "lerobot"
+    try:
+        write_lerobot(root, frames)
+        av.logging.set_level(None)  # lerobot turns FFmpeg's log on
+    except ImportError as e:
+        print(f"lerobot skipped: {e}", file=sys.stderr)
+        return {}
+    videos = sorted((root / "videos").rglob("*.mp4"))
+    return {
+        "lerobot/yuv": (n, lambda: pyav_decode(videos, rgb=False)),
+        "lerobot/rgb": (n, lambda: pyav_decode(videos, rgb=True)),
+        "lerobot/ingest": (n, lambda: ingest_once(str(root), work)),
+    }
+
+
+def bag_tasks(work: Path, frames: list[np.ndarray], kinds: list[str]) -> Tasks:
+    """Write the ROS 2 bag inputs of `kinds`; their decode and ingest tasks."""
+    tasks: Tasks = {}
+    for k, _, _ in BAGS:
+        if k in kinds:
+            bag = work / k
+            write_ros2_bag(bag, "mcap" if k == "mcap" else "sqlite3", frames, compressed=k == "rosbag-jpeg")
+            tasks[f"{k}/rgb"] = (len(frames), lambda bag=bag: bag_decode(bag))
+            tasks[f"{k}/ingest"] = (len(frames), lambda bag=bag: ingest_once(str(bag), work))
+    return tasks
+
+
+def table_rows(size_name: str, t: dict[str, Timing], kinds: list[str], work: Path, no_prefetch: bool) -> list:
+    """The table rows of one size: (source, size, decode, decode+RGB, ingest, JPEG encode timings, note)."""
+    specs = []  # (label, decode task, decode+RGB task, ingest task, note)
+    if "video" in kinds:
+        sha = t["video/sha"]
+        note = f"sha256 of the {(work / 'input.mp4').stat().st_size >> 20} MB file: {sha.cpu_ms * sha.frames:.0f} ms"
+        specs.append(("video (H.264 mp4)", "video/yuv", "video/rgb", "video/ingest", note))
+        if no_prefetch:
+            note = "decoded on the writer's thread"
+            specs.append(("video, no prefetch", "video/yuv", "video/rgb", "video/ingest0", note))
+    if "images" in kinds:
+        note = "limit: cv2.imread on 1 thread; the source reads on 2"
+        specs.append(("images (JPEG folder)", None, "images/rgb", "images/ingest", note))
+    if "lerobot/ingest" in t:
+        note = "+ 6-D state/action, 4 episodes"
+        specs.append(("lerobot v3.0 (AV1)", "lerobot/yuv", "lerobot/rgb", "lerobot/ingest", note))
+    for k, label, what in BAGS:
+        if k in kinds:
+            mb_size = sum(f.stat().st_size for f in (work / k).rglob("*") if f.is_file()) >> 20
+            note = f"{what} + CameraInfo, {mb_size} MB; limit: AnyReader, 1 thread"
+            specs.append((label, None, f"{k}/rgb", f"{k}/ingest", note))
+    return [(label, size_name, yuv and t[yuv], t[rgb], t[ing], t["jpeg"], note) for label, yuv, rgb, ing, note in specs]
+
+
+def bench_size(tmp: Path, size_name: str, kinds: list[str], args: argparse.Namespace) -> list:
+    """Make the inputs of one size, time their tasks in interleaved rounds, and return the table rows."""
+    frames = source_frames(SIZES[size_name], args.loops)
+    work = tmp / size_name
+    work.mkdir()
+    tasks: Tasks = {"jpeg": (len(frames), lambda: jpeg_encode(frames))}
+    if "video" in kinds:
+        tasks.update(video_tasks(work, frames, args.no_prefetch))
+    if "images" in kinds:
+        tasks.update(images_tasks(work, frames))
+    if "lerobot" in kinds:
+        tasks.update(lerobot_tasks(work, frames))
+    tasks.update(bag_tasks(work, frames, kinds))
+    rows = table_rows(size_name, run_rounds(tasks, args.rounds), kinds, work, args.no_prefetch)
+    shutil.rmtree(work)  # raw bags are large
+    print(f"  {size_name}: {len(frames)} frames per input done", file=sys.stderr)
+    return rows
+
+
+def parse_args() -> argparse.Namespace:
+    """The command line (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--loops", type=int, default=2, help="copies of the 200 source frames per input (default 2)")
     ap.add_argument("--sizes", default="480p,720p")
@@ -238,7 +352,12 @@ def main() -> int:
     ap.add_argument(
         "--no-prefetch", action="store_true", help="also time the video source decoding on the caller's thread"
     )
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> int:
+    """Make the inputs of every size, time them and print the table."""
+    args = parse_args()
     if not VIDEO.exists():
         print(f"missing {VIDEO}", file=sys.stderr)
         return 1
@@ -246,116 +365,18 @@ def main() -> int:
     load = os.getloadavg()[0]
     rows = []
     with tempfile.TemporaryDirectory(prefix="d4d-ingest-bench-") as tmp:
-        tmp = Path(tmp)
         for size_name in args.sizes.split(","):
-            frames = source_frames(SIZES[size_name], args.loops)
-            n = len(frames)
-            work = tmp / size_name
-            work.mkdir()
-            tasks: dict[str, tuple[int, Callable]] = {"jpeg": (n, lambda: jpeg_encode(frames))}
-            if "video" in kinds:
-                mp4 = work / "input.mp4"
-                write_mp4(mp4, frames)
-                tasks["video/yuv"] = (n, lambda: pyav_decode([mp4], rgb=False))
-                tasks["video/rgb"] = (n, lambda: pyav_decode([mp4], rgb=True))
-                tasks["video/sha"] = (n, lambda: file_sha256(mp4))
-                tasks["video/ingest"] = (n, lambda: ingest_once(str(mp4), work))
-                if args.no_prefetch:
-                    tasks["video/ingest0"] = (n, lambda: ingest_once(str(mp4), work, prefetch=0))
-            if "images" in kinds:
-                folder = work / "frames"
-                write_jpegs(folder, frames)
-                tasks["images/rgb"] = (n, lambda: imread_all(folder))
-                tasks["images/ingest"] = (n, lambda: ingest_once(str(folder), work))
-            if "lerobot" in kinds:
-                root = work / "lerobot"
-                try:
-                    write_lerobot(root, frames)
-                    av.logging.set_level(None)  # lerobot turns FFmpeg's log on
-                except ImportError as e:
-                    print(f"lerobot skipped: {e}", file=sys.stderr)
-                else:
-                    videos = sorted((root / "videos").rglob("*.mp4"))
-                    tasks["lerobot/yuv"] = (n, lambda: pyav_decode(videos, rgb=False))
-                    tasks["lerobot/rgb"] = (n, lambda: pyav_decode(videos, rgb=True))
-                    tasks["lerobot/ingest"] = (n, lambda: ingest_once(str(root), work))
-            bags = {k: work / k for k in ("rosbag", "mcap", "rosbag-jpeg") if k in kinds}
-            for k, bag in bags.items():
-                write_ros2_bag(bag, "mcap" if k == "mcap" else "sqlite3", frames, compressed=k == "rosbag-jpeg")
-                tasks[f"{k}/rgb"] = (n, lambda bag=bag: bag_decode(bag))
-                tasks[f"{k}/ingest"] = (n, lambda bag=bag: ingest_once(str(bag), work))
-            t = run_rounds(tasks, args.rounds)
-            enc = t["jpeg"]
-            if "video" in kinds:
-                note = f"sha256 of the {mp4.stat().st_size >> 20} MB file: {t['video/sha'].cpu_ms * n:.0f} ms"
-                rows.append(
-                    ("video (H.264 mp4)", size_name, t["video/yuv"], t["video/rgb"], t["video/ingest"], enc, note)
-                )
-                if args.no_prefetch:
-                    rows.append(
-                        (
-                            "video, no prefetch",
-                            size_name,
-                            t["video/yuv"],
-                            t["video/rgb"],
-                            t["video/ingest0"],
-                            enc,
-                            "decoded on the writer's thread",
-                        )
-                    )
-            if "images" in kinds:
-                rows.append(
-                    (
-                        "images (JPEG folder)",
-                        size_name,
-                        None,
-                        t["images/rgb"],
-                        t["images/ingest"],
-                        enc,
-                        "limit: cv2.imread on 1 thread; the source reads on 2",
-                    )
-                )
-            if "lerobot/ingest" in t:
-                rows.append(
-                    (
-                        "lerobot v3.0 (AV1)",
-                        size_name,
-                        t["lerobot/yuv"],
-                        t["lerobot/rgb"],
-                        t["lerobot/ingest"],
-                        enc,
-                        "+ 6-D state/action, 4 episodes",
-                    )
-                )
-            for k, label, what in (
-                ("rosbag", "ROS 2 bag (sqlite3)", "rgb8 Image"),
-                ("mcap", "ROS 2 bag (mcap)", "rgb8 Image"),
-                ("rosbag-jpeg", "ROS 2 bag, JPEG", "CompressedImage q95"),
-            ):
-                if k in bags:
-                    mb_size = sum(f.stat().st_size for f in bags[k].rglob("*") if f.is_file()) >> 20
-                    rows.append(
-                        (
-                            label,
-                            size_name,
-                            None,
-                            t[f"{k}/rgb"],
-                            t[f"{k}/ingest"],
-                            enc,
-                            f"{what} + CameraInfo, {mb_size} MB; limit: AnyReader, 1 thread",
-                        )
-                    )
-            shutil.rmtree(work)  # raw bags are large
-            print(f"  {size_name}: {n} frames per input done", file=sys.stderr)
+            rows += bench_size(Path(tmp), size_name, kinds, args)
     print(
-        f"\n{os.cpu_count()} cores, load average {load:.1f} -> {os.getloadavg()[0]:.1f}; fps = best of {args.rounds} interleaved rounds, "
-        "CPU = median ms of CPU (all threads) per frame"
+        f"\n{os.cpu_count()} cores, load average {load:.1f} -> {os.getloadavg()[0]:.1f}; "
+        f"fps = best of {args.rounds} interleaved rounds, CPU = median ms of CPU (all threads) per frame"
     )
     print_table(rows)
     return 0
 
 
 def print_table(rows: list) -> None:
+    """Print the results table, one row per (source, size)."""
     fmt = "{:<21} {:>4} {:>8} {:>12} {:>12} {:>8} {:>8} {:>12}  {}"
     print(fmt.format("source", "size", "decode", "decode+RGB", "ingest", "ingest/", "ingest/", "JPEG encode", "note"))
     print(fmt.format("", "", "fps", "fps (CPU ms)", "fps (CPU ms)", "dec+RGB", "decode", "fps (CPU ms)", ""))

@@ -61,14 +61,17 @@ def load_frames() -> list[np.ndarray]:
 
 
 def episode_frames(frames: list[np.ndarray], e: int) -> list[np.ndarray]:
+    """The FRAMES frames of episode `e`, looping over the source frames."""
     return [frames[(e * FRAMES + t) % len(frames)] for t in range(FRAMES)]
 
 
 def dir_bytes(path: Path) -> int:
+    """Total size in bytes of the files under `path`."""
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
 
 
 def write_d4d(root: Path, frames, name: str) -> Path:
+    """Write (once) the datasets4d dataset with RGB codec `name`; returns its path."""
     import datasets4d as d4d
     from datasets4d.format.records import EpisodeData, FrameData
 
@@ -94,6 +97,7 @@ def write_d4d(root: Path, frames, name: str) -> Path:
 
 
 def write_lerobot(root: Path, frames, videos: bool) -> Path:
+    """Write (once) the LeRobot dataset, AV1 video when `videos` else images; returns its path."""
     from datasets4d.util.compat import import_lerobot_dataset
 
     LeRobotDataset = import_lerobot_dataset()
@@ -114,6 +118,7 @@ def write_lerobot(root: Path, frames, videos: bool) -> Path:
 
 
 def d4d_rgb_bytes(path: Path) -> int:
+    """Bytes of the stored RGB blobs of a datasets4d dataset."""
     import datasets4d as d4d
 
     col = d4d.open_dataset(str(path)).frames.to_table(columns=["rgb"]).column("rgb")
@@ -121,6 +126,7 @@ def d4d_rgb_bytes(path: Path) -> int:
 
 
 def lerobot_rgb_bytes(path: Path, videos: bool) -> int:
+    """Bytes of a LeRobot dataset's image data (its videos, or its data folder in image mode)."""
     return dir_bytes(path / "videos") if videos else dir_bytes(path / "data")
 
 
@@ -149,6 +155,7 @@ class PeakRSS:
             time.sleep(0.05)
 
     def stop(self) -> int:
+        """Stop sampling; returns the peak summed RSS in bytes."""
         self._stop.set()
         self._t.join()
         return self.peak
@@ -167,6 +174,7 @@ def time_batches(batches, clips: int) -> float:
 
 
 def run_d4d(path: str, clips: int) -> dict:
+    """Clips/s and peak RSS of ClipDataset + ClipLoader on a datasets4d dataset."""
     from loaders import ClipDataset, ClipLoader
 
     rss = PeakRSS()
@@ -182,6 +190,7 @@ def _epochs(loader):
 
 
 def run_lerobot(path: str, clips: int) -> dict:
+    """Clips/s and peak RSS of LeRobotDataset + torch DataLoader on random 16-frame windows."""
     import torch
 
     from datasets4d.util.compat import import_lerobot_dataset
@@ -224,6 +233,7 @@ def _decode_share(path: str, windows: list[tuple[int, int]], times) -> None:
 
 
 def run_decode(path: str, clips: int) -> dict:
+    """Decode limit: clips/s of the codec alone on stored windows, WORKERS forked processes."""
     import multiprocessing as mp
 
     global barrier
@@ -259,6 +269,7 @@ def measure(kind: str, path: Path, clips: int) -> dict:
 
 
 def main() -> None:
+    """Write every configuration, measure each in a subprocess and print the report (--run: one measurement)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", type=int, default=480, help="clips timed per datasets4d configuration")
     ap.add_argument("--lerobot-clips", type=int, default=160, help="clips timed per LeRobot configuration")
@@ -308,10 +319,15 @@ def main() -> None:
 
 
 def report(rows: list[dict]) -> None:
+    """Print the comparison table and whether each datasets4d configuration meets the targets."""
     ref = next((r for r in rows if r["key"] == ("lerobot", "av1 video")), None)
-    head = f"{'loader':<28}{'clips/s':>9}{'x LeRobot':>10}{'RGB MB':>8}{'x LeRobot':>10}{'disk MB':>9}{'peak RSS MB':>12}{'decode limit':>13}{'% of limit':>11}"
+    head = (
+        f"{'loader':<28}{'clips/s':>9}{'x LeRobot':>10}{'RGB MB':>8}{'x LeRobot':>10}{'disk MB':>9}"
+        f"{'peak RSS MB':>12}{'decode limit':>13}{'% of limit':>11}"
+    )
     print(
-        f"\n{EPISODES} episodes x {FRAMES} frames 640x480, random {WINDOW}-frame windows, batch {BATCH}, {WORKERS} workers, {os.cpu_count()} CPUs"
+        f"\n{EPISODES} episodes x {FRAMES} frames 640x480, random {WINDOW}-frame windows, batch {BATCH}, "
+        f"{WORKERS} workers, {os.cpu_count()} CPUs"
     )
     print(head)
     print("-" * len(head))
@@ -321,8 +337,8 @@ def report(rows: list[dict]) -> None:
         lim = f"{r['decode']:.1f}" if r["decode"] else "-"
         pct = f"{100 * r['clips_s'] / r['decode']:.0f} %" if r["decode"] else "-"
         print(
-            f"{r['label']:<28}{r['clips_s']:>9.1f}{speed:>10}{r['rgb_bytes'] / 1e6:>8.1f}{size:>10}{r['disk_bytes'] / 1e6:>9.1f}"
-            f"{r['peak_rss'] / 2**20:>12.0f}{lim:>13}{pct:>11}"
+            f"{r['label']:<28}{r['clips_s']:>9.1f}{speed:>10}{r['rgb_bytes'] / 1e6:>8.1f}{size:>10}"
+            f"{r['disk_bytes'] / 1e6:>9.1f}{r['peak_rss'] / 2**20:>12.0f}{lim:>13}{pct:>11}"
         )
     if ref:
         print("\nTargets: >= 5x LeRobot's clips/s, RGB bytes <= 1.5x LeRobot's, >= 80 % of the codec's decode limit")

@@ -42,7 +42,8 @@ from trainers.loop import train  # noqa: E402
 INPUTS = {"RGB": ["rgb"], "RGB+depth": ["rgb", "depth"], "RGB+depth+flow": ["rgb", "depth", "flow"]}
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=1500, help="policy training steps per run")
     ap.add_argument("--seeds", default="0,1,2", help="training seeds (model init, data order, noise)")
@@ -56,13 +57,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", metavar="OUT", help="write the per-run results as JSON")
     ap.add_argument("--work", metavar="DIR", help="keep datasets and runs here (default: a temporary folder)")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    seeds = [int(s) for s in args.seeds.split(",")]
-    backbones = args.backbones.split(",")
-    work = Path(args.work or tempfile.mkdtemp(prefix="policy-ablation-"))
-    work.mkdir(parents=True, exist_ok=True)
+    return ap.parse_args()
 
+
+def make_datasets(args: argparse.Namespace, work: Path) -> tuple[str, str]:
+    """Ingest the training and held-out synthetic datasets into `work`; returns their paths."""
     train_ds, held_ds = str(work / "train"), str(work / "heldout")
     t0 = time.time()
     size = "size=64x48&gt=flow"
@@ -77,62 +76,91 @@ def main() -> None:
         f"({time.time() - t0:.0f} s) in {work}",
         flush=True,
     )
+    return train_ds, held_ds
 
+
+def world_model(args: argparse.Namespace, work: Path, inputs: list[str], train_ds: str) -> Path:
+    """The run folder of the frozen world model with branches `inputs`, trained first unless a kept one exists."""
+    wm_run = work / f"wm-{'-'.join(inputs)}"
+    if not (wm_run / "model.pt").exists():
+        wm_cfg = tiny_config(
+            "world-model",
+            steps=args.wm_steps,
+            log_every=50,
+            ckpt_every=10**9,
+            model__branches=inputs,
+            model__phases=[{"name": "full", "steps": None, "train": "all"}],
+        )
+        train(wm_cfg, train_ds, wm_run, progress=False)
+    return wm_run
+
+
+def policy_run(
+    args: argparse.Namespace,
+    work: Path,
+    datasets: tuple[str, str],
+    backbone: str,
+    name: str,
+    seed: int,
+    wm_run: Path | None,
+) -> dict:
+    """Train one policy (resuming a kept run), evaluate it on the held-out episodes and print its line."""
+    train_ds, held_ds = datasets
+    inputs = INPUTS[name]
+    over = dict(
+        steps=args.steps,
+        seed=seed,
+        log_every=50,
+        ckpt_every=10**9,
+        data__seed=seed,
+        model__inputs=inputs,
+        model__use_state=not args.no_state,
+    )
+    if wm_run is not None:
+        over.update(model__backbone="world_model", model__world_model=str(wm_run), data__flow_scale=4.0)
+    cfg = tiny_config("policy", **over)
+    run = work / f"policy-{backbone}-{'-'.join(inputs)}-s{seed}"
+    t = time.time()
+    res = train(cfg, train_ds, run, resume=(run / "checkpoints" / "last.pt").exists(), progress=False)
+    ev = evaluate_policy(res.model, cfg, held_ds, seed=seed)
+    result = {
+        "backbone": backbone,
+        "inputs": name,
+        "seed": seed,
+        "train_s": time.time() - t,
+        "final_loss": float(np.mean(res.losses[-20:])) if res.losses else math.nan,
+        **ev,
+    }
+    print(
+        f"  {backbone:<11} {name:<15} seed {seed}: held-out action MSE {ev['action_mse']:.3e}, "
+        f"mean of 8 samples {ev['action_mse_mean8']:.3e}, {time.time() - t:.0f} s",
+        flush=True,
+    )
+    return result
+
+
+def main() -> None:
+    """Make the datasets, train and evaluate every (backbone, inputs, seed) run, and print the table."""
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    backbones = args.backbones.split(",")
+    work = Path(args.work or tempfile.mkdtemp(prefix="policy-ablation-"))
+    work.mkdir(parents=True, exist_ok=True)
+    datasets = make_datasets(args, work)
     results = []
     for backbone in backbones:
         for name, inputs in INPUTS.items():
-            wm_run = None
-            if backbone == "world_model":
-                wm_run = work / f"wm-{'-'.join(inputs)}"
-                if not (wm_run / "model.pt").exists():
-                    wm_cfg = tiny_config(
-                        "world-model",
-                        steps=args.wm_steps,
-                        log_every=50,
-                        ckpt_every=10**9,
-                        model__branches=inputs,
-                        model__phases=[{"name": "full", "steps": None, "train": "all"}],
-                    )
-                    train(wm_cfg, train_ds, wm_run, progress=False)
+            wm_run = world_model(args, work, inputs, datasets[0]) if backbone == "world_model" else None
             for seed in seeds:
-                over = dict(
-                    steps=args.steps,
-                    seed=seed,
-                    log_every=50,
-                    ckpt_every=10**9,
-                    data__seed=seed,
-                    model__inputs=inputs,
-                    model__use_state=not args.no_state,
-                )
-                if wm_run is not None:
-                    over.update(model__backbone="world_model", model__world_model=str(wm_run), data__flow_scale=4.0)
-                cfg = tiny_config("policy", **over)
-                run = work / f"policy-{backbone}-{'-'.join(inputs)}-s{seed}"
-                t = time.time()
-                res = train(cfg, train_ds, run, resume=(run / "checkpoints" / "last.pt").exists(), progress=False)
-                ev = evaluate_policy(res.model, cfg, held_ds, seed=seed)
-                results.append(
-                    {
-                        "backbone": backbone,
-                        "inputs": name,
-                        "seed": seed,
-                        "train_s": time.time() - t,
-                        "final_loss": float(np.mean(res.losses[-20:])) if res.losses else math.nan,
-                        **ev,
-                    }
-                )
-                print(
-                    f"  {backbone:<11} {name:<15} seed {seed}: held-out action MSE {ev['action_mse']:.3e}, "
-                    f"mean of 8 samples {ev['action_mse_mean8']:.3e}, {time.time() - t:.0f} s",
-                    flush=True,
-                )
-
+                results.append(policy_run(args, work, datasets, backbone, name, seed, wm_run))
     print_table(results, args)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 
 
 def print_table(results: list[dict], args: argparse.Namespace) -> None:
+    """Print the markdown table: per backbone and inputs, mean ± std over the seeds."""
     print(
         f"\npolicy ablation: {args.steps} steps, seeds {args.seeds}, state {'off' if args.no_state else 'on'}; "
         "held-out action-chunk MSE, mean ± std over seeds\n"

@@ -36,10 +36,12 @@ from typing import Callable
 
 
 def best_of(repeat: int, run: Callable[[], float]) -> float:
+    """The least of `repeat` timings of `run` (the least disturbed on a shared machine)."""
     return min(run() for _ in range(repeat))
 
 
 def timed_annotation(base: str, work: Path, fn: Callable[[str], object]) -> float:
+    """Seconds `fn` takes to annotate a fresh copy of the dataset `base` (every report must succeed)."""
     path = str(work / f"copy-{time.monotonic_ns()}")
     shutil.copytree(base, path)
     t0 = time.perf_counter()
@@ -51,6 +53,7 @@ def timed_annotation(base: str, work: Path, fn: Callable[[str], object]) -> floa
 
 
 def timed_ingest(uris: list[str], work: Path, fn: Callable[[list[str], str], object]) -> float:
+    """Seconds `fn` takes to ingest `uris` into a fresh dataset (every input must be added)."""
     path = str(work / f"ingest-{time.monotonic_ns()}")
     t0 = time.perf_counter()
     res = fn(uris, path)
@@ -61,6 +64,7 @@ def timed_ingest(uris: list[str], work: Path, fn: Callable[[list[str], str], obj
 
 
 def table(title: str, frames: int, rows: list[tuple[str, float]]) -> None:
+    """Print one markdown table: seconds, frames/s and speed relative to the first row per engine."""
     base = rows[0][1]
     print(f"\n{title} ({frames} frames)")
     print(f"| {'engine':<28} | {'seconds':>8} | {'frames/s':>9} | {'vs local':>8} |")
@@ -69,7 +73,8 @@ def table(title: str, frames: int, rows: list[tuple[str, float]]) -> None:
         print(f"| {name:<28} | {s:8.2f} | {frames / s:9.1f} | {base / s:7.2f}x |")
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line (see the module docstring)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--frames", type=int, default=32)
@@ -82,15 +87,74 @@ def main() -> None:
         help="OpenCV threads per process (default: OpenCV's, all cores); 1 shows "
         "the engines' own process-level scaling",
     )
-    args = p.parse_args()
+    return p.parse_args()
+
+
+# The library, cv2 and Ray are imported inside the functions below: main sets OPENCV_FOR_THREADS_NUM first.
+
+
+def start_ray(args: argparse.Namespace, env: dict[str, str]) -> None:
+    """Start the local 2-CPU Ray cluster (its workers get `env`) and print its start-up time."""
+    import ray
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="lance is not fork-safe")
+        t0 = time.perf_counter()
+        ray.init(
+            num_cpus=2,
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            runtime_env={"env_vars": env} if env else None,
+        )
+        print(
+            f"ray.init(num_cpus=2): {time.perf_counter() - t0:.1f} s; OpenCV threads per process: "
+            f"{args.cv_threads or 'default (all cores)'}; "
+            f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+        )
+
+
+def annotation_rows(repeat: int, base: str, work: Path) -> list[tuple[str, float]]:
+    """Best seconds of flow.dis annotation of a copy of `base` per engine configuration."""
+    from datasets4d.engine.local import annotate
+    from datasets4d.engine.ray_annotate import annotate_ray
+
+    def best(fn: Callable, **kw) -> float:
+        return best_of(
+            repeat, lambda: timed_annotation(base, work, lambda d: fn(d, ["flow.dis"], progress=False, **kw))
+        )
+
+    return [
+        ("local, in-process", best(annotate)),
+        ("local, process pool x2", best(annotate, workers=2)),
+        ("ray, 1 worker", best(annotate_ray, workers=1)),
+        ("ray, 2 workers", best(annotate_ray, workers=2)),
+    ]
+
+
+def ingest_rows(repeat: int, uris: list[str], work: Path) -> list[tuple[str, float]]:
+    """Best seconds of ingesting `uris` per engine configuration."""
+    import datasets4d as d4d
+    from datasets4d.engine.ray_ingest import ingest_ray
+
+    def best(fn: Callable, **kw) -> float:
+        return best_of(repeat, lambda: timed_ingest(uris, work, lambda u, d: fn(u, d, progress=False, **kw)))
+
+    return [
+        ("local", best(d4d.ingest)),
+        ("ray, 1 worker", best(ingest_ray, workers=1)),
+        ("ray, 2 workers", best(ingest_ray, workers=2)),
+    ]
+
+
+def main() -> None:
+    """Make the dataset, time every engine configuration and print the tables."""
+    args = parse_args()
     env = {"OPENCV_FOR_THREADS_NUM": str(args.cv_threads)} if args.cv_threads else {}
     os.environ.update(env)  # before cv2 is imported here; spawned pool workers and Ray workers get it too
     import ray
 
     import datasets4d as d4d
-    from datasets4d.engine.local import annotate
     from datasets4d.engine.ray_annotate import annotate_ray
-    from datasets4d.engine.ray_ingest import ingest_ray
 
     work = Path(tempfile.mkdtemp(prefix="d4d-ray-scale-"))
     try:
@@ -102,80 +166,16 @@ def main() -> None:
         t0 = time.perf_counter()
         d4d.ingest(uris, base, progress=False)
         print(
-            f"dataset: {args.episodes} episodes x {args.frames} frames at {args.size} (made in {time.perf_counter() - t0:.1f} s)"
+            f"dataset: {args.episodes} episodes x {args.frames} frames at {args.size} "
+            f"(made in {time.perf_counter() - t0:.1f} s)"
         )
         n = args.episodes * args.frames
-
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="lance is not fork-safe")
-            t0 = time.perf_counter()
-            ray.init(
-                num_cpus=2,
-                include_dashboard=False,
-                logging_level=logging.WARNING,
-                runtime_env={"env_vars": env} if env else None,
-            )
-            print(
-                f"ray.init(num_cpus=2): {time.perf_counter() - t0:.1f} s; OpenCV threads per process: "
-                f"{args.cv_threads or 'default (all cores)'}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
-            )
+        start_ray(args, env)
         cold = timed_annotation(base, work, lambda d: annotate_ray(d, ["flow.dis"], progress=False, workers=2))
         print(f"first (cold) Ray run, 2 workers, worker processes starting: {cold:.2f} s ({n / cold:.1f} frames/s)")
-
-        rows = [
-            (
-                "local, in-process",
-                best_of(
-                    args.repeat,
-                    lambda: timed_annotation(base, work, lambda d: annotate(d, ["flow.dis"], progress=False)),
-                ),
-            ),
-            (
-                "local, process pool x2",
-                best_of(
-                    args.repeat,
-                    lambda: timed_annotation(
-                        base, work, lambda d: annotate(d, ["flow.dis"], progress=False, workers=2)
-                    ),
-                ),
-            ),
-        ]
-        for w in (1, 2):
-            rows.append(
-                (
-                    f"ray, {w} worker{'s' if w > 1 else ''}",
-                    best_of(
-                        args.repeat,
-                        lambda w=w: timed_annotation(
-                            base, work, lambda d: annotate_ray(d, ["flow.dis"], progress=False, workers=w)
-                        ),
-                    ),
-                )
-            )
-        table("annotate flow.dis (preset medium, forward-backward check)", n, rows)
-
+        table("annotate flow.dis (preset medium, forward-backward check)", n, annotation_rows(args.repeat, base, work))
         if not args.no_ingest:
-            rows = [
-                (
-                    "local",
-                    best_of(
-                        args.repeat, lambda: timed_ingest(uris, work, lambda u, d: d4d.ingest(u, d, progress=False))
-                    ),
-                )
-            ]
-            for w in (1, 2):
-                rows.append(
-                    (
-                        f"ray, {w} worker{'s' if w > 1 else ''}",
-                        best_of(
-                            args.repeat,
-                            lambda w=w: timed_ingest(
-                                uris, work, lambda u, d: ingest_ray(u, d, progress=False, workers=w)
-                            ),
-                        ),
-                    )
-                )
-            table("ingest synthetic tabletop (render + H.264 encode)", n, rows)
+            table("ingest synthetic tabletop (render + H.264 encode)", n, ingest_rows(args.repeat, uris, work))
         ray.shutdown()
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -34,6 +34,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -59,6 +60,7 @@ SOURCES = [
 ]
 DIM = 7
 W, H = 160, 120
+K = [100.0, 0, 79.5, 0, 100.0, 59.5, 0, 0, 1]  # the intrinsics of every frame
 
 
 def episode_summary(rng: np.random.Generator, n: int, has_depth: bool, state: np.ndarray, action: np.ndarray) -> dict:
@@ -91,93 +93,88 @@ def episode_summary(rng: np.random.Generator, n: int, has_depth: bool, state: np
     return out
 
 
-def build(path: Path, episodes: int, frames: int, seed: int = 0) -> None:
-    """Write the benchmark dataset (see the module docstring) with one atomic commit."""
-    t0 = time.time()
-    ds = d4d.create_dataset(str(path), columns={"rgb": {"codec": "jpeg", "quality": 90}})
-    rgb_blob = from_spec({"codec": "jpeg", "quality": 90}).encode(np.full((8, 8, 3), 128, np.uint8))
-    depth_blob = from_spec({"codec": "depth16"}).encode(np.ones((8, 8), np.float32))
-    flow_blob = from_spec({"codec": "flow16"}).encode(np.zeros((8, 8, 2), np.float32))
-    rng = np.random.default_rng(seed)
-    k = [100.0, 0, 79.5, 0, 100.0, 59.5, 0, 0, 1]
-    flow_entry = {
-        "kind": "flow",
-        "scope": "frame",
-        "columns": {"flow": {"codec": "flow16"}},
-        "provenance": {"plugin": "bench", "version": "1", "time": now_iso()},
-    }
-    frag_frames, frag_flow, rows = [], [], []
-    batch: dict[str, list] = {c: [] for c in FRAMES_SCHEMA.names}
-    keys: dict[str, list] = {"episode": [], "camera": [], "frame": [], "flow": []}
+class FrameTables:
+    """Buffers frames-table rows and flow.gt key rows, written as Lance fragments every 100,000 rows."""
 
-    def flush():
-        nonlocal batch, keys
-        if batch["episode"]:
-            frag_frames.extend(
-                write_fragments(pa.table(batch, schema=FRAMES_SCHEMA), ds.table_uri("frames"), schema=FRAMES_SCHEMA)
-            )
-            schema = annotation_table_schema(flow_entry)
-            frag_flow.extend(write_fragments(pa.table(keys, schema=schema), ds.table_uri("flow.gt"), schema=schema))
-        batch = {c: [] for c in FRAMES_SCHEMA.names}
-        keys = {"episode": [], "camera": [], "frame": [], "flow": []}
+    def __init__(self, ds: d4d.Dataset, flow_entry: dict) -> None:
+        self.ds, self.flow_schema = ds, annotation_table_schema(flow_entry)
+        self.rgb_blob = from_spec({"codec": "jpeg", "quality": 90}).encode(np.full((8, 8, 3), 128, np.uint8))
+        self.depth_blob = from_spec({"codec": "depth16"}).encode(np.ones((8, 8), np.float32))
+        self.flow_blob = from_spec({"codec": "flow16"}).encode(np.zeros((8, 8, 2), np.float32))
+        self.frames_fragments: list = []
+        self.flow_fragments: list = []
+        self._reset()
 
-    for e in range(episodes):
-        source, embodiment, robot, has_depth = SOURCES[e % len(SOURCES)]
-        state = np.cumsum(rng.normal(0, 0.02, (frames, DIM)), 0).astype(np.float32) + rng.normal(0, 1, DIM).astype(
-            np.float32
-        )
-        action = np.diff(np.vstack([state, state[-1:]]), axis=0).astype(np.float32)
-        rows.append(
-            {
-                "episode": e,
-                "name": f"bench-{e}",
-                "source": source,
-                "source_uri": f"bench://{e}",
-                "source_checksum": f"bench-{seed}-{e}",
-                "embodiment": embodiment,
-                "robot_type": robot,
-                "cameras": ["cam0"],
-                "widths": [W],
-                "heights": [H],
-                "fps": 30.0,
-                "num_frames": frames,
-                "row_offset": e * frames,
-                "duration_s": frames / 30.0,
-                "has_depth": has_depth,
-                "has_pose": False,
-                "state_dim": DIM,
-                "action_dim": DIM,
-                "task": f"pick the {['red', 'green', 'blue', 'yellow'][e % 4]} block and place it",
-                "meta": json.dumps({"state_names": [f"joint{i}" for i in range(DIM)]}),
-                "summary": json.dumps(episode_summary(rng, frames, has_depth, state, action)),
-                "ingested_at": now_iso(),
-            }
-        )
-        batch["episode"] += [e] * frames
-        batch["camera"] += ["cam0"] * frames
-        batch["frame"] += list(range(frames))
-        batch["timestamp"] += (np.arange(frames) / 30.0).tolist()
-        batch["width"] += [W] * frames
-        batch["height"] += [H] * frames
-        batch["rgb"] += [rgb_blob] * frames
-        batch["depth"] += [depth_blob if has_depth else None] * frames
-        batch["intrinsics"] += [k] * frames
-        batch["pose"] += [None] * frames
+    def _reset(self) -> None:
+        self.batch: dict[str, list] = {c: [] for c in FRAMES_SCHEMA.names}
+        self.keys: dict[str, list] = {"episode": [], "camera": [], "frame": [], "flow": []}
+
+    def add(self, e: int, n: int, has_depth: bool, state: np.ndarray, action: np.ndarray) -> None:
+        """Add the n frames of episode e (one camera) and their flow.gt keys."""
+        batch, keys = self.batch, self.keys
+        batch["episode"] += [e] * n
+        batch["camera"] += ["cam0"] * n
+        batch["frame"] += list(range(n))
+        batch["timestamp"] += (np.arange(n) / 30.0).tolist()
+        batch["width"] += [W] * n
+        batch["height"] += [H] * n
+        batch["rgb"] += [self.rgb_blob] * n
+        batch["depth"] += [self.depth_blob if has_depth else None] * n
+        batch["intrinsics"] += [K] * n
+        batch["pose"] += [None] * n
         batch["state"] += state.tolist()
         batch["action"] += action.tolist()
-        keys["episode"] += [e] * frames
-        keys["camera"] += ["cam0"] * frames
-        keys["frame"] += list(range(frames))
-        keys["flow"] += [flow_blob] * frames
+        keys["episode"] += [e] * n
+        keys["camera"] += ["cam0"] * n
+        keys["frame"] += list(range(n))
+        keys["flow"] += [self.flow_blob] * n
         if len(batch["episode"]) >= 100_000:
-            flush()
-        if e % 200 == 0:
-            print(f"  building: {e}/{episodes} episodes, {time.time() - t0:.0f} s", flush=True)
-    flush()
+            self.flush()
+
+    def flush(self) -> None:
+        """Write what is buffered as fragments of the frames and flow.gt tables."""
+        if self.batch["episode"]:
+            table = pa.table(self.batch, schema=FRAMES_SCHEMA)
+            self.frames_fragments += write_fragments(table, self.ds.table_uri("frames"), schema=FRAMES_SCHEMA)
+            keys = pa.table(self.keys, schema=self.flow_schema)
+            self.flow_fragments += write_fragments(keys, self.ds.table_uri("flow.gt"), schema=self.flow_schema)
+        self._reset()
+
+
+def episode_row(e: int, frames: int, seed: int, summary: dict) -> dict:
+    """The episodes-table row of episode e (its source, embodiment and robot from SOURCES)."""
+    source, embodiment, robot, has_depth = SOURCES[e % len(SOURCES)]
+    return {
+        "episode": e,
+        "name": f"bench-{e}",
+        "source": source,
+        "source_uri": f"bench://{e}",
+        "source_checksum": f"bench-{seed}-{e}",
+        "embodiment": embodiment,
+        "robot_type": robot,
+        "cameras": ["cam0"],
+        "widths": [W],
+        "heights": [H],
+        "fps": 30.0,
+        "num_frames": frames,
+        "row_offset": e * frames,
+        "duration_s": frames / 30.0,
+        "has_depth": has_depth,
+        "has_pose": False,
+        "state_dim": DIM,
+        "action_dim": DIM,
+        "task": f"pick the {['red', 'green', 'blue', 'yellow'][e % 4]} block and place it",
+        "meta": json.dumps({"state_names": [f"joint{i}" for i in range(DIM)]}),
+        "summary": json.dumps(summary),
+        "ingested_at": now_iso(),
+    }
+
+
+def commit(ds: d4d.Dataset, tables: FrameTables, rows: list[dict], flow_entry: dict) -> None:
+    """Write the episodes table and commit it with the frames and flow.gt fragments in one atomic commit."""
     frag_eps = write_fragments(
         pa.Table.from_pylist(rows, schema=EPISODES_SCHEMA), ds.table_uri("episodes"), schema=EPISODES_SCHEMA
     )
-    ann_schema = annotation_table_schema(flow_entry)
 
     def update(card, versions):
         card["tables"]["frames"], card["tables"]["episodes"] = versions["frames"], versions["episodes"]
@@ -186,13 +183,40 @@ def build(path: Path, episodes: int, frames: int, seed: int = 0) -> None:
     commit_tables(
         ds.uri,
         {
-            "frames": (FRAMES_SCHEMA, frag_frames),
+            "frames": (FRAMES_SCHEMA, tables.frames_fragments),
             "episodes": (EPISODES_SCHEMA, frag_eps),
-            "flow.gt": (ann_schema, frag_flow),
+            "flow.gt": (tables.flow_schema, tables.flow_fragments),
         },
         update,
         "bench",
     )
+
+
+def build(path: Path, episodes: int, frames: int, seed: int = 0) -> None:
+    """Write the benchmark dataset (see the module docstring) with one atomic commit."""
+    t0 = time.time()
+    ds = d4d.create_dataset(str(path), columns={"rgb": {"codec": "jpeg", "quality": 90}})
+    flow_entry = {
+        "kind": "flow",
+        "scope": "frame",
+        "columns": {"flow": {"codec": "flow16"}},
+        "provenance": {"plugin": "bench", "version": "1", "time": now_iso()},
+    }
+    tables = FrameTables(ds, flow_entry)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for e in range(episodes):
+        has_depth = SOURCES[e % len(SOURCES)][3]
+        state = np.cumsum(rng.normal(0, 0.02, (frames, DIM)), 0).astype(np.float32) + rng.normal(0, 1, DIM).astype(
+            np.float32
+        )
+        action = np.diff(np.vstack([state, state[-1:]]), axis=0).astype(np.float32)
+        rows.append(episode_row(e, frames, seed, episode_summary(rng, frames, has_depth, state, action)))
+        tables.add(e, frames, has_depth, state, action)
+        if e % 200 == 0:
+            print(f"  building: {e}/{episodes} episodes, {time.time() - t0:.0f} s", flush=True)
+    tables.flush()
+    commit(ds, tables, rows, flow_entry)
     (path / "bench.json").write_text(json.dumps({"episodes": episodes, "frames": frames, "seed": seed, "layout": 2}))
     print(f"  built {episodes * frames:,} frames in {time.time() - t0:.1f} s")
 
@@ -221,51 +245,55 @@ def cli_stats(path: Path, runs: int = 3) -> tuple[float, float]:
     return best
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=2000)
     ap.add_argument("--frames", type=int, default=500)
     ap.add_argument("--work", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "d4d-stats-bench"))
     ap.add_argument("--rebuild", action="store_true")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def dataset(args: argparse.Namespace) -> Path:
+    """The benchmark dataset's path, built first unless --work already holds one of the wanted size."""
     path = Path(args.work) / f"ds-{args.episodes}x{args.frames}"
     wanted = {"episodes": args.episodes, "frames": args.frames, "seed": 0, "layout": 2}
     if args.rebuild or not (path / "bench.json").exists() or json.loads((path / "bench.json").read_text()) != wanted:
         shutil.rmtree(path, ignore_errors=True)
         print(f"building {args.episodes * args.frames:,}-frame dataset in {path}")
         build(path, args.episodes, args.frames)
-    ds = d4d.open_dataset(str(path))
-    total = ds.num_frames
-    summary_bytes = sum(len(s or "") for s in ds.episodes_table()["summary"].to_pylist())
-    print(
-        f"\ndataset: {len(ds.episode_ids()):,} episodes, {total:,} frames; summaries {summary_bytes / 1e6:.1f} MB "
-        f"({summary_bytes / len(ds.episode_ids()) / 1e3:.1f} kB per episode)"
-    )
+    return path
 
-    t_cli, cpu_cli = cli_stats(path)
-    t = time.perf_counter()
-    st = compute_stats(d4d.open_dataset(str(path)))
-    t_stats = time.perf_counter() - t
-    t = time.perf_counter()
-    lerobot_stats(d4d.open_dataset(str(path)))
-    t_lerobot = time.perf_counter() - t
 
-    # baseline 1: the same state/action statistics from a scan of the frames table's metadata
+def seconds(fn: Callable[[], object]) -> tuple[object, float]:
+    """The result of `fn` and the wall seconds it took."""
     t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def scan_stats(path: Path) -> dict[str, tuple]:
+    """Baseline: state/action (mean, std, quantiles) from a scan of the frames table's metadata."""
     meta = d4d.open_dataset(str(path)).frames.to_table(columns=["state", "action"])
     state = np.asarray(meta["state"].combine_chunks().flatten()).reshape(-1, DIM).astype(np.float64)
     action = np.asarray(meta["action"].combine_chunks().flatten()).reshape(-1, DIM).astype(np.float64)
-    truth = {
+    return {
         k: (v.mean(0), v.std(0), np.quantile(v, QUANTILES, axis=0)) for k, v in (("state", state), ("action", action))
     }
-    t_scan = time.perf_counter() - t
-    # baseline 2: decoding every frame blob, extrapolated from 2,000 real 640x480 JPEG decodes
+
+
+def blob_decode_seconds(total: int) -> float:
+    """Baseline: decoding every frame blob, extrapolated from 2,000 real 640x480 JPEG decodes."""
     frame = cv2.imencode(".jpg", np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8))[1].tobytes()
     t = time.perf_counter()
     for _ in range(2000):
         cv2.imdecode(np.frombuffer(frame, np.uint8), cv2.IMREAD_COLOR)
-    t_blobs = (time.perf_counter() - t) / 2000 * total
+    return (time.perf_counter() - t) / 2000 * total
 
+
+def check_quantiles(st: dict, truth: dict[str, tuple]) -> tuple[float, bool]:
+    """Assert the means and stds match numpy's; the largest quantile error and whether all are within the bound."""
     err = 0.0
     within = True
     for key, (mean, std, q) in truth.items():
@@ -277,8 +305,11 @@ def main() -> None:
             within &= bool(np.all(diff <= bound + 1e-9))
         np.testing.assert_allclose(got["mean"], mean, rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose(got["std"], std, rtol=1e-4, atol=1e-9)
+    return err, within
 
-    # proof that stats reads no frame or annotation table: hide them and run it again
+
+def hidden_tables_stats(path: Path) -> float:
+    """Wall seconds of `d4d stats` with the frames and annotation tables hidden: proof that it reads neither."""
     hidden = []
     for p in [path / "frames.lance", *sorted((path / "annotations").glob("*.lance"))]:
         p.rename(p.with_name(p.name + ".hidden"))
@@ -288,6 +319,27 @@ def main() -> None:
     finally:
         for p in hidden:
             p.with_name(p.name + ".hidden").rename(p)
+    return t_hidden
+
+
+def main() -> None:
+    """Build (or reuse) the dataset, time stats and the baselines, and print the comparison."""
+    args = parse_args()
+    path = dataset(args)
+    ds = d4d.open_dataset(str(path))
+    total = ds.num_frames
+    summary_bytes = sum(len(s or "") for s in ds.episodes_table()["summary"].to_pylist())
+    print(
+        f"\ndataset: {len(ds.episode_ids()):,} episodes, {total:,} frames; summaries {summary_bytes / 1e6:.1f} MB "
+        f"({summary_bytes / len(ds.episode_ids()) / 1e3:.1f} kB per episode)"
+    )
+    t_cli, cpu_cli = cli_stats(path)
+    st, t_stats = seconds(lambda: compute_stats(d4d.open_dataset(str(path))))
+    _, t_lerobot = seconds(lambda: lerobot_stats(d4d.open_dataset(str(path))))
+    truth, t_scan = seconds(lambda: scan_stats(path))
+    t_blobs = blob_decode_seconds(total)
+    err, within = check_quantiles(st, truth)
+    t_hidden = hidden_tables_stats(path)
 
     print(f"\n{'what':<58} {'seconds':>9} {'vs d4d stats':>13}")
     rows = [
@@ -302,7 +354,8 @@ def main() -> None:
     for name, v in rows:
         print(f"{name:<58} {v:>9.3f} {v / t_cli:>12.2f}x")
     print(
-        f"\nstate/action quantiles vs numpy on all {total:,} frames: max |error| {err:.2e}, within the sketch's bound: {within}"
+        f"\nstate/action quantiles vs numpy on all {total:,} frames: max |error| {err:.2e}, "
+        f"within the sketch's bound: {within}"
     )
     print(f"machine load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(

@@ -1,4 +1,4 @@
-"""Third-party plugins: a package's entry points add a source and an exporter that `d4d` lists and uses.
+"""Third-party plugins: a package's entry points add a source, an exporter and a codec that `d4d` lists and uses.
 
 The package is a folder plus its ``NAME-0.1.dist-info/`` (METADATA, entry_points.txt) on the
 PYTHONPATH of the `d4d` subprocesses; nothing is installed. Beside it sits a broken plugin whose
@@ -8,17 +8,22 @@ import fails: it is listed as failed and breaks nothing else.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
 from conftest import one_line_error, run_d4d
 
 TOY_PLUGIN = '''
-"""A third-party datasets4d plugin package: a source of .toy files and an exporter."""
+"""A third-party datasets4d plugin package: a source of .toy files, an exporter and a codec."""
 
+import dataclasses
 import json
+from typing import ClassVar
 
 import numpy as np
 
+from datasets4d.codecs.base import FrameCodec
 from datasets4d.export.base import Exporter
 from datasets4d.format.records import EpisodeData, FrameData
 from datasets4d.sources.base import Option, Source
@@ -51,6 +56,23 @@ class ToyExporter(Exporter):
             rows.append([r["episode"], r["num_frames"], int(first[0, 0, 0])])
         (out / "episodes.json").write_text(json.dumps(rows))
         return {"files": 1}
+
+
+@dataclasses.dataclass(frozen=True)
+class InvertCodec(FrameCodec):
+    """Lossless toy codec: uint8 HxWx3 frames stored inverted, behind a 4-byte height/width header."""
+
+    name: ClassVar[str] = "invert8"
+    max_error: ClassVar[float] = 0.0
+
+    def encode(self, arr):
+        h, w = arr.shape[:2]
+        return h.to_bytes(2, "little") + w.to_bytes(2, "little") + (255 - arr).tobytes()
+
+    def decode(self, data):
+        data = bytes(data)
+        h, w = int.from_bytes(data[:2], "little"), int.from_bytes(data[2:4], "little")
+        return 255 - np.frombuffer(data[4:], np.uint8).reshape(h, w, 3)
 '''
 
 
@@ -72,7 +94,8 @@ def plugins_on_path(tmp_path, monkeypatch):
         root,
         "toyplug",
         TOY_PLUGIN,
-        "[datasets4d.sources]\ntoy = toyplug:ToySource\n\n[datasets4d.exporters]\ntoyexport = toyplug:ToyExporter\n",
+        "[datasets4d.sources]\ntoy = toyplug:ToySource\n\n[datasets4d.exporters]\ntoyexport = toyplug:ToyExporter\n"
+        "\n[datasets4d.codecs]\ninvert8 = toyplug:InvertCodec\n",
     )
     _package(
         root, "brokenplug", "import no_such_module_d4d  # noqa: F401\n", "[datasets4d.sources]\nbroken = brokenplug:X\n"
@@ -87,6 +110,7 @@ def test_plugins_lists_the_third_party_and_the_broken_plugin(plugins_on_path):
     listed = json.loads(r.stdout)
     assert listed["sources"]["toy"] == "toy scenes: a .toy file holds the frame count"
     assert listed["exporters"]["toyexport"].startswith("one JSON file")
+    assert listed["codecs"]["invert8"].startswith("Lossless toy codec") and "h264" in listed["codecs"]
     assert listed["sources"]["broken"].startswith("(failed to load: ModuleNotFoundError")
     assert {"video", "synthetic"} <= set(listed["sources"]) and "lerobot" in listed["exporters"]
     text = run_d4d("plugins")
@@ -115,3 +139,20 @@ def test_using_the_broken_plugin_is_one_line_error(plugins_on_path):
     (plugins_on_path / "a.toy").write_text("2")
     r = run_d4d("ingest", str(plugins_on_path / "a.toy"), "--into", str(plugins_on_path / "ds"), "--kind", "broken")
     one_line_error(r, "plugin 'broken'", "cannot be used", "No module named 'no_such_module_d4d'")
+
+
+def test_third_party_codec_stores_a_column(plugins_on_path):
+    tmp = plugins_on_path
+    ds = str(tmp / "ds")
+    make = f"import datasets4d as d4d; d4d.create_dataset({ds!r}, columns={{'rgb': {{'codec': 'invert8'}}}})"
+    r = subprocess.run([sys.executable, "-c", make], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    (tmp / "a.toy").write_text("4")
+    r = run_d4d("ingest", str(tmp / "a.toy"), "--into", ds, "--brightness", "40")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(run_d4d("info", ds, "--json").stdout)["columns"]["rgb"]["codec"] == "invert8"
+    r = run_d4d("verify", ds, "--full")
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = run_d4d("export", ds, "--format", "toyexport", "--out", str(tmp / "out"))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp / "out" / "episodes.json").read_text()) == [[0, 4, 40]]

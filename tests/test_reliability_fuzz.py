@@ -2,11 +2,12 @@
 
 Each case copies one real input (bedroom.mp4, the slambook2 RGB-D folder, the evo ROS 1 /
 ROS 2 / MCAP logs, a tabletop image bag written with rosbags, the LeRobot v3.0 dataset),
-mutates it deterministically (truncation, bit flips, zeroed or duplicated blocks, broken
-JSON/YAML/text fields, missing files) and ingests it into a copy of a small dataset; bag
-and MCAP cases also read trajectories. A case passes when nothing but a ``D4DError``
-escapes (or the input is skipped with a one-line message), the process neither crashes nor
-hangs, and ``verify(full=True)`` passes with the dataset's earlier episode untouched.
+mutates it deterministically (datasets4d.testing.fuzz: truncation, bit flips, zeroed or
+duplicated blocks, broken JSON/YAML/text fields; or a missing file) and ingests it into a
+copy of a small dataset; bag and MCAP cases also read trajectories. A case passes when
+nothing but a ``D4DError`` escapes (or the input is skipped with a one-line message), the
+process neither crashes nor hangs, and ``verify(full=True)`` passes with the dataset's
+earlier episode untouched.
 
 The cases run in a harness subprocess (this file run as a script), so a crash in a C
 decoder is caught and reported instead of killing pytest; the harness resumes after it.
@@ -30,89 +31,12 @@ from pathlib import Path
 
 import pytest
 
+from datasets4d.testing.fuzz import mutate_file
+
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[1] / "shared" / "data"
 FAMILIES = ("video", "images", "rosbag1", "ros2", "mcap", "imagebag", "lerobot")
 CASE_TIMEOUT_S = 120
-
-
-# ----- mutations (deterministic given the rng) ----------------------------------------------------------
-
-
-def mutate_bytes(data: bytes, rng: random.Random, cheap: bool = False) -> tuple[bytes, str]:
-    """One byte-level mutation; `cheap` keeps the file short (for inputs that are slow to decode whole)."""
-    ops = ["truncate", "header"] if cheap else ["truncate", "flip", "flip", "zero", "dup", "header", "empty"]
-    op = rng.choice(ops)
-    n = len(data)
-    if op == "truncate":
-        cut = int(n * (rng.uniform(0.01, 0.3) if cheap else rng.uniform(0.0, 0.98)))
-        return data[:cut], f"truncate to {cut}/{n} bytes"
-    if op == "empty":
-        return b"", "empty file"
-    buf = bytearray(data)
-    if op in ("flip", "header"):
-        k = rng.choice([1, 8, 64, 512])
-        hi = min(n, 1024) if op == "header" else n
-        for _ in range(k):
-            i = rng.randrange(hi)
-            buf[i] ^= 1 << rng.randrange(8)
-        return bytes(buf), f"{k} bit flips in the first {hi} bytes" if op == "header" else f"{k} bit flips"
-    if op == "zero":
-        size, at = rng.choice([16, 256, 4096]), rng.randrange(n)
-        buf[at : at + size] = bytes(len(buf[at : at + size]))
-        return bytes(buf), f"zero {size} bytes at {at}"
-    size, src, dst = rng.choice([64, 1024, 8192]), rng.randrange(n), rng.randrange(n)
-    return bytes(buf[:dst] + buf[src : src + size] + buf[dst:]), f"duplicate {size} bytes from {src} at {dst}"
-
-
-def mutate_text(text: str, rng: random.Random) -> tuple[str, str]:
-    """One line/token-level mutation of a whitespace-separated text file (pose.txt)."""
-    lines = text.splitlines()
-    op = rng.choice(["drop_line", "dup_line", "cut_line", "token", "extra", "swap", "blank"])
-    i = rng.randrange(len(lines))
-    if op == "drop_line":
-        del lines[i]
-    elif op == "dup_line":
-        lines.insert(i, lines[i])
-    elif op == "cut_line":
-        lines[i] = lines[i][: rng.randrange(len(lines[i]) + 1)]
-    elif op in ("token", "extra"):
-        toks = lines[i].split()
-        bad = rng.choice(["nan", "inf", "-1e400", "abc", "0", "1e308", "--", "0x1F"])
-        if op == "token" and toks:
-            toks[rng.randrange(len(toks))] = bad
-        else:
-            toks.append(bad)
-        lines[i] = " ".join(toks)
-    elif op == "swap":
-        j = rng.randrange(len(lines))
-        lines[i], lines[j] = lines[j], lines[i]
-    else:
-        lines[i] = ""
-    return "\n".join(lines) + "\n", f"{op} at line {i}"
-
-
-def mutate_json(text: str, rng: random.Random) -> tuple[str, str]:
-    """Break a JSON document: truncate it, or delete/replace a random key deep inside."""
-    if rng.random() < 0.25:
-        cut = rng.randrange(len(text))
-        return text[:cut], f"truncate JSON at {cut}"
-    doc = json.loads(text)
-    path, node = [], doc
-    while isinstance(node, (dict, list)) and node and (not path or rng.random() < 0.6):
-        key = rng.choice(list(node)) if isinstance(node, dict) else rng.randrange(len(node))
-        parent, path = node, path + [key]
-        node = node[key]
-    if not path:
-        return "[]", "replace the document with []"
-    value = rng.choice([None, "", -1, 0, "x", [], {}, 1e308, True, [1, 2, 3]])
-    if isinstance(parent, dict) and rng.random() < 0.4:
-        del parent[path[-1]]
-        what = f"delete {'/'.join(map(str, path))}"
-    else:
-        parent[path[-1]] = value
-        what = f"set {'/'.join(map(str, path))} = {value!r}"
-    return json.dumps(doc), what
 
 
 # ----- cases ------------------------------------------------------------------------------------------------
@@ -130,19 +54,6 @@ def _copy(src: Path, dst: Path) -> Path:
     return dst
 
 
-def _mutate_file(path: Path, rng: random.Random, cheap: bool = False) -> str:
-    if path.suffix == ".json":
-        text, what = mutate_json(path.read_text(), rng)
-        path.write_text(text)
-    elif path.suffix in (".txt", ".yaml") and rng.random() < 0.7:
-        text, what = mutate_text(path.read_text(), rng)
-        path.write_text(text)
-    else:
-        data, what = mutate_bytes(path.read_bytes(), rng, cheap)
-        path.write_bytes(data)
-    return f"{path.name}: {what}"
-
-
 def _pick(folder: Path, rng: random.Random, weights: dict[str, float]) -> Path:
     files = sorted(p for p in folder.rglob("*") if p.is_file())
     w = [next((v for k, v in weights.items() if k in p.name), 1.0) for p in files]
@@ -153,14 +64,14 @@ def build_case(family: str, rng: random.Random, work: Path, quick: bool) -> tupl
     """Make one mutated input; returns (input path, what was mutated, read_trajectory arguments or {})."""
     if family == "video":
         path = _copy(DATA / "video" / "sam2_bedroom" / "bedroom.mp4", work / "in.mp4")
-        return str(path), _mutate_file(path, rng, cheap=quick or rng.random() < 0.5), {}
+        return str(path), mutate_file(path, rng, cheap=quick or rng.random() < 0.5), {}
     if family == "images":
         root = _copy(DATA / "rgbd" / "slambook2_rgbd_5frames", work / "rgbd")
         if rng.random() < 0.15:
             victim = _pick(root, rng, {})
             victim.unlink()
             return str(root), f"{victim.name}: removed", {}
-        return str(root), _mutate_file(_pick(root, rng, {"pose": 3.0}), rng), {}
+        return str(root), mutate_file(_pick(root, rng, {"pose": 3.0}), rng), {}
     if family == "rosbag1":
         name, traj = rng.choice(
             [
@@ -171,14 +82,14 @@ def build_case(family: str, rng: random.Random, work: Path, quick: bool) -> tupl
         if quick:
             name, traj = "tf_example.bag", {"parent": "odom", "child": "base_link"}
         path = _copy(DATA / "bags" / "evo" / name, work / name)
-        return str(path), _mutate_file(path, rng), traj
+        return str(path), mutate_file(path, rng), traj
     if family == "ros2":
         root = _copy(DATA / "bags" / "evo" / "tf_example_ros2", work / "tf_example_ros2")
         victim = root / ("metadata.yaml" if rng.random() < 0.3 else "tf_example.db3")
-        return str(root), _mutate_file(victim, rng), {"parent": "odom", "child": "base_link"}
+        return str(root), mutate_file(victim, rng), {"parent": "odom", "child": "base_link"}
     if family == "mcap":
         path = _copy(DATA / "bags" / "evo" / "nav2_turtlebot.mcap", work / "nav2.mcap")
-        return str(path), _mutate_file(path, rng), {"topic": "/odom"}
+        return str(path), mutate_file(path, rng), {"topic": "/odom"}
     if family == "imagebag":
         from datasets4d.sources.synthetic.render import render_episode
         from datasets4d.testing.bags import write_tabletop_bag
@@ -187,11 +98,11 @@ def build_case(family: str, rng: random.Random, work: Path, quick: bool) -> tupl
         enc = rng.choice(["rgb8", "jpeg", "png", "bgr8"])
         path = work / "tt.bag"
         write_tabletop_bag(str(path), "ros1", frames, 10, encodings={"cam0": enc})
-        return str(path), f"({enc}) " + _mutate_file(path, rng), {}
+        return str(path), f"({enc}) " + mutate_file(path, rng), {}
     if family == "lerobot":
         root = _copy(DATA / "lerobot" / "so101_v30_novideo", work / "so101")
         victim = _pick(root, rng, {"info.json": 4.0, "file-000.parquet": 2.0, "MANIFEST": 0.0, "SHA256SUMS": 0.0})
-        return str(root), f"{victim.relative_to(root)}: " + _mutate_file(victim, rng).split(": ", 1)[1], {}
+        return str(root), f"{victim.relative_to(root)}: " + mutate_file(victim, rng).split(": ", 1)[1], {}
     raise ValueError(family)
 
 

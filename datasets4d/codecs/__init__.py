@@ -20,6 +20,7 @@ Two kinds exist:
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from datasets4d.codecs.base import CodecError, FrameCodec
@@ -28,6 +29,8 @@ from datasets4d.codecs.flow import Flow16Codec
 from datasets4d.codecs.image import JpegCodec, PngCodec
 from datasets4d.codecs.raw import RawCodec
 from datasets4d.codecs.video import AV1Codec, H264Codec, VideoCodec, VideoEncoder
+from datasets4d.util.plugins import CODECS as CODECS_GROUP
+from datasets4d.util.plugins import Plugins, load
 
 Codec = FrameCodec | VideoCodec
 
@@ -41,14 +44,28 @@ RGB_CODECS = ("jpeg", "png", "h264", "av1")
 VIDEO_CODECS = ("h264", "av1")
 
 
+@functools.lru_cache(maxsize=1)
+def installed_codecs() -> Plugins:
+    """Codecs that installed packages add under the entry-point group ``datasets4d.codecs`` (read once)."""
+    return load(CODECS_GROUP, (FrameCodec, VideoCodec))
+
+
+def codec_class(name: str) -> type[FrameCodec] | type[VideoCodec] | None:
+    """The class of a codec name: a built-in one, else an installed plugin; None when unknown."""
+    return CODECS.get(name) or installed_codecs().get(name)
+
+
 def from_spec(spec: dict[str, Any]) -> Codec:
     """The codec object of a spec dict (inverse of ``codec.spec()``); ValueError for a bad spec."""
     if not isinstance(spec, dict) or "codec" not in spec:
         raise ValueError(f"codec spec must be a dict with a 'codec' key, got {spec!r}")
     name = spec["codec"]
-    cls = CODECS.get(name)
+    cls = codec_class(name)
     if cls is None:
-        raise ValueError(f"unknown codec {name!r} (known: {', '.join(CODECS)})")
+        failed = installed_codecs().failed.get(name)
+        if failed:
+            raise ValueError(f"codec {name!r} (plugin) cannot be used: {failed}")
+        raise ValueError(f"unknown codec {name!r} (known: {', '.join([*CODECS, *installed_codecs()])})")
     params = {k: v for k, v in spec.items() if k != "codec"}
     try:
         return cls(**params)
@@ -72,5 +89,7 @@ __all__ = [
     "VIDEO_CODECS",
     "VideoCodec",
     "VideoEncoder",
+    "codec_class",
     "from_spec",
+    "installed_codecs",
 ]

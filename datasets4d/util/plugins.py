@@ -1,9 +1,9 @@
 """The one plugin mechanism: classes registered under an entry-point group, checked against the group's base.
 
-Sources (``datasets4d.sources``), annotators (``datasets4d.annotators``) and exporters
-(``datasets4d.exporters``) are found this way; an installed package adds its own by declaring
-entry points in those groups. A plugin that cannot be loaded does not break the others: `d4d plugins`
-lists it with the reason, and using it raises one :class:`PluginError` line.
+Sources (``datasets4d.sources``), annotators (``datasets4d.annotators``), exporters
+(``datasets4d.exporters``) and storage codecs (``datasets4d.codecs``) are found this way; an installed
+package adds its own by declaring entry points in those groups. A plugin that cannot be loaded does not
+break the others: `d4d plugins` lists it with the reason, and using it raises one :class:`PluginError` line.
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ from datasets4d.errors import D4DError
 
 log = logging.getLogger(__name__)
 
-#: The entry-point groups of the three extension points.
+#: The entry-point groups of the extension points.
 SOURCES, ANNOTATORS, EXPORTERS = "datasets4d.sources", "datasets4d.annotators", "datasets4d.exporters"
+CODECS = "datasets4d.codecs"
 
 
 class PluginError(D4DError):
@@ -38,8 +39,8 @@ def names(group: str) -> list[str]:
     return sorted({ep.name for ep in entry_points(group=group)})
 
 
-def load(group: str, base: type, name_attr: str | None = None) -> Plugins:
-    """The plugins of an entry-point group, each checked to be a subclass of `base`, in entry-point order.
+def load(group: str, base: type | tuple[type, ...], name_attr: str | None = None) -> Plugins:
+    """The plugins of an entry-point group, each checked to be a subclass of `base` (or of one of several).
 
     Each class is keyed by its entry-point name, or by its class attribute `name_attr` (e.g. a source's
     ``kind``) when that is set. Plugins that fail to import, or are not `base` subclasses, go to ``failed``.
@@ -54,7 +55,10 @@ def load(group: str, base: type, name_attr: str | None = None) -> Plugins:
             failed[ep.name] = f"{type(e).__name__}: {e}"
             continue
         if not (isinstance(obj, type) and issubclass(obj, base)):
-            failed[ep.name] = f"{ep.value} is not a subclass of {base.__module__}.{base.__qualname__}"
+            bases = " or ".join(
+                f"{b.__module__}.{b.__qualname__}" for b in (base if isinstance(base, tuple) else (base,))
+            )
+            failed[ep.name] = f"{ep.value} is not a subclass of {bases}"
             continue
         classes[(getattr(obj, name_attr, "") if name_attr else "") or ep.name] = obj
     return Plugins(group, classes, failed)
