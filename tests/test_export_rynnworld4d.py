@@ -10,7 +10,7 @@ from conftest import exported_with_cli
 
 from datasets4d import ingest, open_dataset
 from datasets4d.export.rynnworld4d import apply_crop, crop_intrinsics, crop_transform
-from datasets4d.export.video import read_mp4, read_mp4_luma
+from datasets4d.testing.mp4 import read_mp4, read_mp4_luma
 from datasets4d.util.colorize import depth_to_u8, flow_to_rgb
 
 URI = "synthetic://tabletop?episodes=2&frames=6&seed=8&size=96x64&gt=flow"

@@ -3,7 +3,7 @@
 ```
 OUT/videos/CLIP.mp4     RGB, H.264
 OUT/depth/CLIP.mp4      depth as 8-bit video: luma = round(depth / 5 m · 255), clipped to [0, 5] m,
-                        0 = invalid; full-range luma, read the Y plane (datasets4d.export.video.read_mp4_luma)
+                        0 = invalid; full-range luma, read the Y plane (as datasets4d.testing.mp4.read_mp4_luma does)
 OUT/flow/CLIP.mp4       optical flow, colour-coded (Middlebury wheel: hue = direction,
                         saturation = |flow| / flow_max_px, black = invalid)
 OUT/captions.json       per clip: caption segments (text, first and last frame) and task

@@ -32,6 +32,18 @@ class Option:
     flag: bool = False
 
 
+def parse_bool(text: str | bool) -> bool:
+    """A yes/no option from its command-line text (true/false, yes/no, on/off, 1/0) or a bool."""
+    if isinstance(text, bool):
+        return text
+    value = str(text).strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"expected true or false, got {text!r}")
+
+
 class Source(abc.ABC):
     """Base class of source plugins.
 

@@ -22,18 +22,6 @@ def holds_files(folder: str | os.PathLike, suffixes: tuple[str, ...]) -> bool:
         return False
 
 
-def parse_bool(text: str | bool) -> bool:
-    """A yes/no option from its command-line text (true/false, yes/no, on/off, 1/0) or a bool."""
-    if isinstance(text, bool):
-        return text
-    value = str(text).strip().lower()
-    if value in ("1", "true", "yes", "on"):
-        return True
-    if value in ("0", "false", "no", "off"):
-        return False
-    raise ValueError(f"expected true or false, got {text!r}")
-
-
 def failed_episode(name: str, uri: str, checksum: str, source: str, error: SourceError) -> EpisodeData:
     """An episode whose frames raise `error`: the ingest loop skips it with that message and goes on.
 

@@ -23,8 +23,8 @@ import numpy as np
 
 from datasets4d.errors import SourceError
 from datasets4d.format.records import EpisodeData, FrameData
-from datasets4d.sources.base import Option, Source
-from datasets4d.sources.files import CAMERA, failed_episode, parse_bool
+from datasets4d.sources.base import Option, Source, parse_bool
+from datasets4d.sources.files import CAMERA, failed_episode
 from datasets4d.sources.images.calibration import find_calibration, intrinsics_matrix, load_calibration
 from datasets4d.sources.images.decode import read_depth, read_rgb
 from datasets4d.sources.images.layouts import (

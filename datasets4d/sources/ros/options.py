@@ -7,18 +7,7 @@ from typing import Any
 import numpy as np
 
 from datasets4d.errors import SourceError
-from datasets4d.sources.base import Option
-
-
-def parse_bool(text: str) -> bool:
-    """An option's true/false text (true, yes, on, 1 / false, no, off, 0)."""
-    value = text.strip().lower()
-    if value in ("1", "true", "yes", "on"):
-        return True
-    if value in ("0", "false", "no", "off"):
-        return False
-    raise ValueError(f"expected true or false, not {text!r}")
-
+from datasets4d.sources.base import Option, parse_bool
 
 #: What RosbagSource and McapSource read from their options (the flag=True ones are `d4d ingest` flags).
 OPTIONS = (

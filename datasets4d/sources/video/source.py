@@ -16,8 +16,8 @@ import av
 
 from datasets4d.errors import SourceError
 from datasets4d.format.records import EpisodeData, FrameData
-from datasets4d.sources.base import Option, Source
-from datasets4d.sources.files import CAMERA, IMAGE_SUFFIXES, VIDEO_SUFFIXES, failed_episode, holds_files, parse_bool
+from datasets4d.sources.base import Option, Source, parse_bool
+from datasets4d.sources.files import CAMERA, IMAGE_SUFFIXES, VIDEO_SUFFIXES, failed_episode, holds_files
 from datasets4d.sources.video.packets import packet_times
 from datasets4d.sources.video.probe import VideoInfo, probe_video
 from datasets4d.sources.video.reader import DecodedFrame, VideoReader
