@@ -159,7 +159,9 @@ class Clips:
         raw["position"] = np.asarray(positions, np.int64)
         if len(self.order.groups) > 1:
             raw["group"] = [self.order.group_names[g] for g in group]
-        return collate(raw, arena)
+        batch = collate(raw, arena)
+        arena.release_unused()
+        return batch
 
     def _transformed(self, raw: dict[str, Any], positions: np.ndarray, epoch: int) -> list[dict[str, Any]]:
         """Each clip of a raw batch through the transforms, with an RNG of (seed, epoch, position)."""

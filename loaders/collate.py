@@ -39,6 +39,7 @@ class Arena:
     def __init__(self, shared: bool, pool=None, token: str = "") -> None:
         self.shared, self.pool, self.token = shared, pool, token
         self._owners: dict[int, tuple[np.ndarray, Any]] = {}
+        self._handed: set[int] = set()  # ids of pooled arrays handed out by `output`
 
     def empty(self, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
         """An uninitialised array of this shape and dtype: pooled or fresh shared memory in workers, else numpy."""
@@ -73,8 +74,15 @@ class Arena:
         owner = hit[1]
         if isinstance(owner, SharedArray):
             owner.layout = layout
+            self._handed.add(id(owner.array))
             return owner
         return apply_layout(owner, layout)
+
+    def release_unused(self) -> None:
+        """Give back the pooled buffers of arrays that did not become part of the batch (intermediates)."""
+        for key, (_, owner) in self._owners.items():
+            if isinstance(owner, SharedArray) and key not in self._handed:
+                self.pool.release(owner.block.slot, owner.ticket)
 
 
 CHANNELS_FIRST = ("permute", (0, 1, 4, 2, 3))  # [B,T,H,W,C] -> [B,T,C,H,W]

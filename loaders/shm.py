@@ -97,12 +97,19 @@ class WorkerPool:
             slot = empty[0]
             old = self.blocks.pop(slot, None)
             if old is not None:
-                old.map.close()
+                # Never unmap: this process may still hold views of the old buffer (the queue's feeder
+                # thread keeps the last batch it pickled until the next one), and a released ticket says
+                # only that the trainer is done with it. The mapping goes when its last view does.
                 os.close(old.fd)
             self.blocks[slot] = Block(nbytes, slot)
         ticket = next(self.tickets)
         self.control.issued[slot] = ticket
         return self.blocks[slot], ticket
+
+    def release(self, slot: int, ticket: int) -> None:
+        """Return a buffer that was taken but never handed to the trainer (an intermediate array)."""
+        if self.control.issued[slot] == ticket:
+            self.control.released[slot] = ticket
 
 
 class SharedArray:

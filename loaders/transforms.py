@@ -15,6 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from datasets4d.util.geometry import unproject
+
 IMAGE_KEYS_NEAREST = ("depth", "flow", "sceneflow")  # resampled without mixing neighbours (edges, NaN)
 
 
@@ -48,18 +50,10 @@ def derive_sceneflow(
             (d1[i] > 0).astype(np.float32), mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )
         ok = ok_flow & (d0[i] > 0) & (valid1 > 1 - 1e-6)
-        p0 = _unproject(ka[i], u, v, d0[i])
-        p1 = _unproject(kb[i], mu, mv, z1)
+        p0 = unproject(d0[i], ka[i], u, v).astype(np.float32)
+        p1 = unproject(z1, kb[i], mu, mv).astype(np.float32)
         out[i][ok] = (p1 - p0)[ok]
     return out.reshape(lead + (h, w, 3))
-
-
-def _unproject(K: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Z K^-1 [u, v, 1] for every pixel -> [H, W, 3] float32 (no skew assumed beyond K's own)."""
-    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    y = (v - cy) / fy
-    x = (u - cx - s * y) / fx
-    return np.stack([x * z, y * z, z], axis=-1).astype(np.float32)
 
 
 def _image_keys(sample: dict) -> list[str]:

@@ -18,8 +18,8 @@ from datasets4d.errors import D4DError
 from datasets4d.sources.base import Option, load_sources
 
 
-def register(subparsers) -> None:
-    """Add the `ingest` subcommand."""
+def register(subparsers, source_flags: bool = True) -> None:
+    """Add the `ingest` subcommand (without the source flags when another command runs: no plugins loaded)."""
     s = subparsers.add_parser("ingest", help="ingest sources into a dataset")
     s.add_argument("uris", nargs="+", metavar="URI")
     s.add_argument("--into", required=True, metavar="DS")
@@ -30,7 +30,7 @@ def register(subparsers) -> None:
     s.add_argument(
         "--wait", type=float, default=0.0, metavar="SECONDS", help="wait for another writer instead of failing"
     )
-    flags = source_flags()
+    flags = declared_flags() if source_flags else {}
     for opt in flags.values():
         s.add_argument("--" + opt.name.replace("_", "-"), type=opt.type, metavar=opt.metavar, help=opt.help)
     s.add_argument("--option", action="append", metavar="KEY=VALUE", help="any source option (repeatable)")
@@ -39,7 +39,7 @@ def register(subparsers) -> None:
     s.set_defaults(func=cmd_ingest, source_flags=tuple(flags))
 
 
-def source_flags() -> dict[str, Option]:
+def declared_flags() -> dict[str, Option]:
     """The `d4d ingest` source flags: the flag options of every installed source, merged by name.
 
     The first declaration gives the type and metavar; the help names each source (or sources) with its own text.

@@ -19,19 +19,32 @@ from datasets4d.errors import D4DError
 COMMANDS = (ingest, info, verify, plugins, demo, record, annotate, stats, query, view, export, train)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The `d4d` argument parser with every subcommand."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The `d4d` argument parser with every subcommand.
+
+    `command`: the subcommand about to run, when known. Only `ingest` needs the source plugins (its flags
+    are their declared options), so other commands skip loading them (and cv2, av, ...): a faster start.
+    """
     p = argparse.ArgumentParser(prog="d4d", description="datasets4d: one sharded 4D format for manipulation video")
     p.add_argument("-v", "--verbose", action="store_true", help="log details (and show tracebacks)")
     sub = p.add_subparsers(dest="command", required=True)
-    for command in COMMANDS:
-        command.register(sub)
+    for module in COMMANDS:
+        if module is ingest:
+            ingest.register(sub, source_flags=command in (None, "ingest"))
+        else:
+            module.register(sub)
     return p
+
+
+def _command(argv: list[str]) -> str | None:
+    """The subcommand named in `argv` (its first word that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run one `d4d` command; returns its exit status."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command(argv)).parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )

@@ -16,6 +16,7 @@ back off (the padded size is what the stream itself says).
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence
@@ -44,6 +45,17 @@ _TIME_BASE = Fraction(1, 30)  # nominal; timestamps are frame indices and are no
 def rgb_to_i420(rgb: np.ndarray) -> np.ndarray:
     """uint8 HxWx3 RGB (even H, W) -> (H*3/2) x W planar I420, as ``VideoFrame.from_ndarray`` takes it."""
     return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2YUV_I420)
+
+
+_SCRATCH = threading.local()  # per thread: the I420 staging buffer, reused across decodes
+
+
+def i420_scratch(nbytes: int) -> np.ndarray:
+    """This thread's reusable staging buffer of at least `nbytes` (a fresh one per decode costs page faults)."""
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or buf.size < nbytes:
+        buf = _SCRATCH.buf = np.empty(nbytes, np.uint8)
+    return buf[:nbytes]
 
 
 def i420_to_rgb(frame: av.VideoFrame, scratch: np.ndarray, dst: np.ndarray) -> None:
@@ -292,7 +304,7 @@ class _Conversion:
                 raise CodecError(f"{self.name}: odd coded size {frame.width}x{frame.height}")
             self.out = self.target(frame)
             self.size = (frame.width, frame.height)
-            self.scratch = np.empty(frame.width * frame.height * 3 // 2, np.uint8)
+            self.scratch = i420_scratch(frame.width * frame.height * 3 // 2)
         if (frame.width, frame.height) != self.size or frame.format.name != "yuv420p":
             raise CodecError(
                 f"{self.name}: frame {self.count} is {frame.format.name} {frame.width}x{frame.height},"
