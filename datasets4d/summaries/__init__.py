@@ -1,1 +1,1 @@
-"""Per-episode summaries, mergeable sketches, and dataset statistics merged from them."""
+"""Per-episode summaries and mergeable sketches, computed at ingest and annotate (merged by datasets4d.analysis)."""
