@@ -32,3 +32,25 @@ def tree_sha256(path: str | os.PathLike, skip_hidden: bool = False) -> str:
             for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
+
+
+def weights_sha256(path: str | os.PathLike) -> str:
+    """sha256 of model weights: a file's bytes, or a folder's files (names and contents).
+
+    The digest annotators record as provenance ``weights_sha256``, kept exactly as datasets
+    already hold it: a folder's files whose names do not start with "." (hidden folders are
+    walked), in the string order of their joined paths, each hashed as its path relative to the
+    folder (no separator) followed by its bytes. It is not tree_sha256 (NUL separators, order by
+    path parts); a file gives the same digest as file_sha256.
+    """
+    root = os.fspath(path)
+    if os.path.isfile(root):
+        return file_sha256(root)
+    h = hashlib.sha256()
+    files = sorted(os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs if not f.startswith("."))
+    for f in files:
+        h.update(os.path.relpath(f, root).encode())
+        with open(f, "rb") as fh:
+            for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
